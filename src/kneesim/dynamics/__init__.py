@@ -1,0 +1,1 @@
+"""Stanmore knee-simulator dynamics under ISO 14243-1-style loading."""

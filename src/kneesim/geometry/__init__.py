@@ -1,0 +1,1 @@
+"""Implant geometry: meshes, the parametric built-in implant, seating, pose and element grids."""

@@ -1,0 +1,1 @@
+"""The EF-vs-surrogate study: one command, report and figures."""

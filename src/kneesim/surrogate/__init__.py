@@ -1,0 +1,1 @@
+"""The Kriging surrogate contact model: sampling, static analyses, screening, fitting."""
