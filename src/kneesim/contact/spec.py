@@ -1,0 +1,85 @@
+"""A JSON-able recipe for building an EF contact model, so other processes can rebuild it.
+
+Ray-casting scenes cannot be pickled to worker processes or Dask workers, and a surrogate must
+record what it was built from; both use this recipe. ``build_contact_model(spec)`` builds (and,
+per process, caches) the model.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass(frozen=True)
+class ImplantSpec:
+    """kind: ``"builtin"`` (the parametric implant; ``params`` overrides its defaults) or
+    ``"files"`` (``femoral``/``insert`` STL paths, ``units`` "mm"|"m", ``seat``, ``mirror``)."""
+
+    kind: str = "builtin"
+    params: dict = field(default_factory=dict)
+    femoral: str | None = None
+    insert: str | None = None
+    units: str = "mm"
+    seat: bool = False
+    mirror: bool = False
+    split_z_mm: float | None = None
+
+    def build(self):
+        """The :class:`kneesim.geometry.implant.Implant` this recipe describes."""
+        if self.kind == "builtin":
+            from kneesim.geometry.parametric import ParametricImplant, builtin_implant
+
+            return builtin_implant(ParametricImplant(**self.params))
+        if self.kind == "files":
+            from kneesim.geometry.mesh_io import load_implant
+
+            return load_implant(
+                self.femoral, self.insert, units=self.units, seat=self.seat,
+                split_z_mm=self.split_z_mm, mirror=self.mirror,
+            )
+        raise ValueError(f"implant kind must be 'builtin' or 'files', got {self.kind!r}")
+
+
+@dataclass(frozen=True)
+class ContactSpec:
+    """implant: :class:`ImplantSpec`. ef: :class:`kneesim.contact.ef.EFParameters` fields
+    (modulus_mpa, poisson, thickness_mm, law). grid: elements per compartment (AP, ML)."""
+
+    implant: ImplantSpec = field(default_factory=ImplantSpec)
+    ef: dict = field(default_factory=dict)
+    grid: tuple[int, int] = (63, 35)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["grid"] = list(self.grid)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ContactSpec":
+        try:
+            return cls(
+                implant=ImplantSpec(**d.get("implant", {})),
+                ef=dict(d.get("ef", {})),
+                grid=tuple(int(v) for v in d.get("grid", (63, 35))),
+            )
+        except TypeError as exc:
+            raise ValueError(f"invalid contact spec {d!r}: {exc}") from exc
+
+    def key(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
+def build_contact_model(spec: ContactSpec):
+    """Build the EF contact model of ``spec`` (cached per process: building costs ~0.1-1 s)."""
+    return _build_cached(spec.key())
+
+
+@functools.lru_cache(maxsize=4)
+def _build_cached(key: str):
+    from kneesim.contact.ef import EFContactModel, EFParameters
+
+    spec = ContactSpec.from_dict(json.loads(key))
+    implant = spec.implant.build()
+    return EFContactModel.from_implant(implant, grid_shape=spec.grid, params=EFParameters(**spec.ef))
