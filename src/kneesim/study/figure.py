@@ -1,0 +1,82 @@
+"""The study's Figure 1: six motions and six loads over the cycle, EF and surrogate overlaid,
+plus an EF pressure-map snapshot of both compartments at the peak axial load."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from kneesim.dynamics.result import SimulationResult  # noqa: E402
+from kneesim.geometry.grid import LATERAL, MEDIAL, ElementGrid  # noqa: E402
+from kneesim.geometry.pose import LOAD_NAMES, LOAD_UNITS, POSE_NAMES, POSE_UNITS  # noqa: E402
+
+_STYLE = {0: dict(color="k", lw=2.0), 1: dict(color="tab:red", lw=1.3, ls="--")}
+_UNIT_LABEL = {"mm": "mm", "deg": "deg", "N": "N", "Nmm": "N·mm"}
+_LONG = {
+    "xt": "xt (AP)", "yt": "yt (SI)", "zt": "zt (ML)", "xr": "xr (VV)", "yr": "yr (IE)",
+    "zr": "zr (flexion)", "Fx": "Fx (AP)", "Fy": "Fy (SI)", "Fz": "Fz (ML)", "Tx": "Tx (VV)",
+    "Ty": "Ty (IE)", "Tz": "Tz (FE)",
+}
+
+
+def _percent(result: SimulationResult, period_s: float) -> np.ndarray:
+    t = np.asarray(result.time_s) - result.time_s[0]
+    return 100.0 * t / period_s
+
+
+def plot_figure1(
+    results: dict[str, SimulationResult],
+    path: Path,
+    period_s: float = 1.0,
+    pressure: tuple[ElementGrid, np.ndarray, float] | None = None,
+    title: str = "",
+) -> Path:
+    """Write the comparison figure to ``path`` (PNG).
+
+    results: label -> simulation (first one drawn solid black, as the reference).
+    pressure: optional ``(grid, pressure_MPa (n,), time_s)``: the EF pressure map drawn below.
+    """
+    rows = 5 if pressure is not None else 4
+    fig = plt.figure(figsize=(13, 3.0 * rows), constrained_layout=True)
+    gs = fig.add_gridspec(rows, 3)
+    names = list(POSE_NAMES) + list(LOAD_NAMES)
+    units = list(POSE_UNITS) + list(LOAD_UNITS)
+    for k, (name, unit) in enumerate(zip(names, units)):
+        ax = fig.add_subplot(gs[k // 3, k % 3])
+        for i, (label, res) in enumerate(results.items()):
+            data = res.pose[:, k] if k < 6 else res.loads[:, k - 6]
+            ax.plot(_percent(res, period_s), data, label=label, **_STYLE.get(i, {}))
+        ax.set_title(_LONG[name], fontsize=10)
+        ax.set_ylabel(_UNIT_LABEL[unit])
+        ax.set_xlabel("gait cycle (%)")
+        ax.set_xlim(0, 100 * max(1, round((results[next(iter(results))].time_s[-1]) / period_s)))
+        ax.grid(alpha=0.3)
+        if k == 0:
+            ax.legend(fontsize=9)
+    if pressure is not None:
+        grid, p, t = pressure
+        ax = fig.add_subplot(gs[4, :])
+        vmax = max(float(np.max(p)), 1e-9)
+        sc = None
+        for comp in (MEDIAL, LATERAL):
+            sel = grid.compartment == comp
+            c = grid.centers[sel]
+            # view from above: ML (z) horizontal, AP (x) vertical
+            sc = ax.scatter(c[:, 2], c[:, 0], c=p[sel], s=4, marker="s", cmap="inferno",
+                            vmin=0.0, vmax=vmax, linewidths=0)
+        ax.set_aspect("equal")
+        ax.set_xlabel("z, medial(-) to lateral(+) (mm)")
+        ax.set_ylabel("x, posterior to anterior (mm)")
+        ax.set_title(f"EF contact pressure at peak axial load (t = {t:.3f} s), both compartments")
+        fig.colorbar(sc, ax=ax, label="pressure (MPa)", shrink=0.9)
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

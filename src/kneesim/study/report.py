@@ -1,0 +1,80 @@
+"""Write the study's report: ``report.json`` (machine-readable) and ``report.md`` (for people)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from kneesim.study.bounds import SEED_BOUNDS
+from kneesim.study.compare import COMPARED
+
+# The study's own sampling figures (seed abstract), shown beside ours.
+SEED_SAMPLING = {"n_candidates": 5000, "n_initial": 500, "n_screened_kept": 675, "n_accepted": 622}
+
+
+def write_report_json(report: dict, out_dir: Path) -> Path:
+    path = Path(out_dir) / "report.json"
+    path.write_text(json.dumps(report, indent=2, sort_keys=False) + "\n")
+    return path
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+
+
+def render_markdown(report: dict) -> str:
+    """The report as Markdown: errors, CPU time and sampling, each beside the study's value."""
+    seed = report["seed_bounds"]
+    lines = [f"# kneesim study: EF vs Kriging surrogate ({report.get('implant', 'implant')})", ""]
+    lines += [
+        "Surrogate dynamic simulation compared with the EF dynamic simulation on the same time "
+        "grid. MAE is the maximum absolute error over the cycle, as in the study.",
+        "",
+        "## Errors per degree of freedom",
+        "",
+        "| quantity | RMSE | max abs error |",
+        "| --- | --- | --- |",
+    ]
+    for col in COMPARED:
+        lines.append(f"| {col} | {_fmt(report['rmse'][col])} | {_fmt(report['mae'][col])} |")
+    lines += ["", "## Against the study's figures", "",
+              "| figure | study | this run (worst column) | met |", "| --- | --- | --- | --- |"]
+    for metric, label in (("rmse", "RMSE"), ("mae", "max error")):
+        for kind, row in seed[metric].items():
+            lines.append(
+                f"| {label} {kind.replace('_', ' (')}) | < {row['seed_bound']:g} | "
+                f"{_fmt(row['this_run'])} ({row['worst_column']}) | {'yes' if row['meets'] else 'NO'} |"
+            )
+    cpu = report["cpu_s"]
+    lines += [
+        f"| speed-up EF / surrogate simulation | {SEED_BOUNDS['speedup']:g}x (17 min vs 20 s) | "
+        f"{report['speedup']:.1f}x | {'yes' if seed['speedup']['meets'] else 'NO'} |",
+        "",
+        "## CPU time (s)",
+        "",
+        "| stage | study (Matlab, 3 GHz Xeon) | this run |",
+        "| --- | --- | --- |",
+        f"| EF dynamic simulation | {SEED_BOUNDS['cpu_s']['ef_simulation']:.0f} | {cpu['ef_simulation']:.2f} |",
+        f"| surrogate dynamic simulation | < {SEED_BOUNDS['cpu_s']['surrogate_simulation']:.0f} | {cpu['surrogate_simulation']:.2f} |",
+        f"| surrogate build (static analyses + Kriging) | not reported | {cpu['surrogate_build']:.1f} |",
+        "",
+        "## Sampling",
+        "",
+        "| count | study | this run |",
+        "| --- | --- | --- |",
+    ]
+    for key, value in report["sampling"].items():
+        lines.append(f"| {key} | {SEED_SAMPLING.get(key, '-')} | {value} |")
+    if report.get("out_of_box_queries") is not None:
+        lines += ["", f"Surrogate queries outside its training box during the simulation: "
+                      f"{report['out_of_box_queries']} of {report.get('surrogate_queries', '?')}."]
+    if report.get("reused_stages"):
+        lines += ["", "Stages reused from an earlier run: " + ", ".join(report["reused_stages"]) + "."]
+    lines += ["", "![Figure 1](figure1.png)", ""]
+    return "\n".join(lines)
+
+
+def write_report_md(report: dict, out_dir: Path) -> Path:
+    path = Path(out_dir) / "report.md"
+    path.write_text(render_markdown(report))
+    return path

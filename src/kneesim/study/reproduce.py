@@ -1,0 +1,256 @@
+"""The whole study in one call: EF simulation -> surrogate build -> surrogate simulation ->
+comparison, report and figure. Each stage lands in its own sub-folder of the output folder with
+a ``stage.json`` recording the settings that made it; a second run with the same settings reuses
+finished stages (and says so), so an interrupted study resumes. The surrogate build resumes
+from its own store of static analyses.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from kneesim import __version__
+from kneesim.contact.spec import ContactSpec, ImplantSpec, build_contact_model
+from kneesim.study.bounds import SEED_BOUNDS, check_against_seed
+from kneesim.study.compare import compare
+from kneesim.study.figure import plot_figure1
+from kneesim.study.report import write_report_json, write_report_md
+
+STAGES = ("ef_simulation", "surrogate_build", "surrogate_simulation")
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    """Everything that defines a study (parallelism excluded: it does not change results).
+
+    contact: the EF model (implant, EF parameters, grid). profile_csv: a load-profile CSV or None
+    for the built-in ISO 14243-1-like approximation. restraint: ``iso2009`` | ``iso2002`` |
+    ``none``. simulation: keyword arguments of :func:`kneesim.dynamics.simulate.simulate`
+    (solver, tolerances, samples per cycle). build: fields of
+    :class:`kneesim.surrogate.build.BuildSettings`.
+    """
+
+    contact: ContactSpec = field(default_factory=ContactSpec)
+    profile_csv: str | None = None
+    restraint: str = "iso2009"
+    cycles: int = 1
+    simulation: dict = field(default_factory=dict)
+    build: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["contact"] = self.contact.to_dict()
+        return d
+
+    def stage_key(self, stage: str) -> str:
+        """A hash of the settings a stage depends on (later stages depend on earlier ones)."""
+        d = self.to_dict()
+        parts = {"ef_simulation": ["contact", "profile_csv", "restraint", "cycles", "simulation"]}
+        parts["surrogate_build"] = parts["ef_simulation"] + ["build"]
+        parts["surrogate_simulation"] = parts["surrogate_build"]
+        blob = json.dumps({k: d[k] for k in parts[stage]}, sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _log(msg: str, progress: bool) -> None:
+    if progress:
+        print(f"[kneesim reproduce] {msg}", flush=True)
+
+
+def _stage_done(stage_dir: Path, key: str) -> bool:
+    marker = stage_dir / "stage.json"
+    if not marker.exists():
+        return False
+    try:
+        info = json.loads(marker.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return info.get("key") == key and info.get("status") == "done"
+
+
+def _mark_done(stage_dir: Path, key: str, extra: dict) -> None:
+    info = {"key": key, "status": "done", "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
+    tmp = stage_dir / "stage.json.tmp"
+    tmp.write_text(json.dumps(info, indent=2))
+    tmp.replace(stage_dir / "stage.json")
+
+
+def _simulate(contact_model, settings: StudySettings, progress: bool):
+    from kneesim.dynamics.profile import builtin_profile, load_profile_csv
+    from kneesim.dynamics.restraints import restraint_by_name
+    from kneesim.dynamics.simulate import simulate
+
+    profile = load_profile_csv(settings.profile_csv) if settings.profile_csv else builtin_profile()
+    result = simulate(
+        contact_model,
+        profile=profile,
+        restraint=restraint_by_name(settings.restraint),
+        cycles=settings.cycles,
+        progress=progress,
+        **settings.simulation,
+    )
+    return result, profile
+
+
+def _run_simulation_stage(stage_dir: Path, contact_model, settings, progress, extra_summary):
+    from kneesim.dynamics.output import write_simulation_outputs
+
+    result, profile = _simulate(contact_model, settings, progress)
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    write_simulation_outputs(result, stage_dir, extra_summary=extra_summary)
+    if result.status != "ok":
+        raise RuntimeError(f"simulation in {stage_dir} did not finish: {result.message}")
+    return result, profile
+
+
+def reproduce(
+    out_dir: Path,
+    settings: StudySettings = StudySettings(),
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run (or resume) the study into ``out_dir``; return the report dict (also written to
+    ``out_dir/report.json``, ``report.md`` and ``figure1.png``)."""
+    from kneesim.dynamics.output import read_trajectory_csv
+    from kneesim.surrogate.build import BuildSettings, build_surrogate
+    from kneesim.surrogate.executors import make_executor
+    from kneesim.surrogate.model import load_surrogate
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "settings.json").write_text(json.dumps(settings.to_dict(), indent=2, default=str))
+    reused: list[str] = []
+    t_start = time.perf_counter()
+    ef_model = build_contact_model(settings.contact)
+    summary_extra = {"contact": settings.contact.to_dict()}
+
+    # 1. EF dynamic simulation (the baseline; it also defines the design space)
+    ef_dir, key = out_dir / "ef_simulation", settings.stage_key("ef_simulation")
+    if _stage_done(ef_dir, key):
+        _log("stage 1/4 EF simulation: reusing the finished run in " + str(ef_dir), progress)
+        ef_result = read_trajectory_csv(ef_dir / "trajectory.csv")
+        ef_summary = json.loads((ef_dir / "summary.json").read_text())
+        reused.append("ef_simulation")
+    else:
+        _log("stage 1/4 EF simulation", progress)
+        ef_result, _ = _run_simulation_stage(ef_dir, ef_model, settings, progress,
+                                             {**summary_extra, "contact_model": "ef"})
+        ef_summary = json.loads((ef_dir / "summary.json").read_text())
+        _mark_done(ef_dir, key, {"cpu_s": ef_result.cpu_s})
+
+    # 2. surrogate build
+    model_dir, key = out_dir / "surrogate_model", settings.stage_key("surrogate_build")
+    if _stage_done(model_dir, key):
+        _log("stage 2/4 surrogate build: reusing the finished model in " + str(model_dir), progress)
+        surrogate = load_surrogate(model_dir)
+        build_report = json.loads((model_dir / "build_report.json").read_text())
+        reused.append("surrogate_build")
+    else:
+        _log("stage 2/4 surrogate build (static analyses, screening, Kriging)", progress)
+        build_settings = BuildSettings(**settings.build)
+        with make_executor(workers, scheduler) as executor:
+            surrogate, build_report = build_surrogate(
+                ef_result, settings.contact, model_dir, settings=build_settings,
+                executor=executor, progress=progress,
+            )
+        _mark_done(model_dir, key, {"build_s": build_report.get("build_s")})
+
+    # 3. surrogate dynamic simulation, same profile and solver settings
+    sur_dir, key = out_dir / "surrogate_simulation", settings.stage_key("surrogate_simulation")
+    if _stage_done(sur_dir, key):
+        _log("stage 3/4 surrogate simulation: reusing the finished run in " + str(sur_dir), progress)
+        sur_result = read_trajectory_csv(sur_dir / "trajectory.csv")
+        sur_summary = json.loads((sur_dir / "summary.json").read_text())
+        reused.append("surrogate_simulation")
+    else:
+        _log("stage 3/4 surrogate simulation", progress)
+        surrogate.reset_counters()
+        sur_result, _ = _run_simulation_stage(sur_dir, surrogate, settings, progress,
+                                              {**summary_extra, "contact_model": "surrogate"})
+        counts = {"out_of_box_queries": surrogate.out_of_box_count, "surrogate_queries": surrogate.query_count}
+        summary = json.loads((sur_dir / "summary.json").read_text())
+        summary.update(counts)
+        (sur_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        if counts["out_of_box_queries"]:
+            print(f"warning: {counts['out_of_box_queries']} of {counts['surrogate_queries']} surrogate "
+                  "queries were outside its training box", flush=True)
+        sur_summary = summary
+        _mark_done(sur_dir, key, {"cpu_s": sur_result.cpu_s})
+
+    # 4. comparison, report, figure
+    _log("stage 4/4 comparison, report and figure", progress)
+    errors = compare(ef_result, sur_result)
+    cpu = {
+        "ef_simulation": float(ef_summary["cpu_s"]),
+        "surrogate_simulation": float(sur_summary["cpu_s"]),
+        "surrogate_build": float(build_report.get("build_s", float("nan"))),
+    }
+    speedup = cpu["ef_simulation"] / max(cpu["surrogate_simulation"], 1e-12)
+    period_s = _period(settings)
+    peak = int(np.argmax(ef_result.applied[:, 0]))
+    state = ef_model.evaluate(ef_result.pose[peak])
+    plot_figure1(
+        {"EF": ef_result, "surrogate": sur_result}, out_dir / "figure1.png", period_s=period_s,
+        pressure=(ef_model.grid, state.pressure_mpa, float(ef_result.time_s[peak])),
+        title=f"kneesim: EF vs Kriging surrogate ({_implant_label(settings.contact.implant)})",
+    )
+    report = {
+        "implant": _implant_label(settings.contact.implant),
+        "rmse": errors["rmse"],
+        "mae": errors["mae"],
+        "compared_samples": errors["n_samples"],
+        "cpu_s": cpu,
+        "speedup": speedup,
+        "rhs_evaluations": {"ef_simulation": ef_summary.get("rhs_evaluations"),
+                            "surrogate_simulation": sur_summary.get("rhs_evaluations")},
+        "sampling": {k: build_report.get(k) for k in
+                     ("n_candidates", "n_initial", "n_screened_kept", "n_accepted", "n_failed")},
+        "chosen": build_report.get("chosen"),
+        "seed_bounds": {**SEED_BOUNDS, "check": check_against_seed(errors, speedup)},
+        "out_of_box_queries": sur_summary.get("out_of_box_queries"),
+        "surrogate_queries": sur_summary.get("surrogate_queries"),
+        "peak_axial_load": {"time_s": float(ef_result.time_s[peak]),
+                            "max_pressure_MPa": float(np.max(state.pressure_mpa)),
+                            "elements_in_contact": int(np.count_nonzero(state.pressure_mpa > 0))},
+        "reused_stages": reused,
+        "wall_s": time.perf_counter() - t_start,
+        "settings": settings.to_dict(),
+        "versions": _versions(),
+    }
+    # report.md reads the per-figure verdicts under seed_bounds
+    write_report_json(report, out_dir)
+    write_report_md({**report, "seed_bounds": report["seed_bounds"]["check"]}, out_dir)
+    return report
+
+
+def _period(settings: StudySettings) -> float:
+    from kneesim.dynamics.profile import builtin_profile, load_profile_csv
+
+    profile = load_profile_csv(settings.profile_csv) if settings.profile_csv else builtin_profile()
+    return float(profile.period_s)
+
+
+def _implant_label(spec: ImplantSpec) -> str:
+    if spec.kind == "builtin":
+        return "built-in parametric CR implant"
+    return f"{Path(spec.femoral).name} on {Path(spec.insert).name}"
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+    import platform
+
+    out = {"kneesim": __version__, "python": platform.python_version()}
+    for name in ("numpy", "scipy", "sympy", "trimesh", "embreex", "numba", "matplotlib"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
