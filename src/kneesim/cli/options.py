@@ -1,0 +1,49 @@
+"""Command-line options shared by the sub-commands that build an EF contact model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def add_implant_arguments(p) -> None:
+    """Implant and EF options shared by the sub-commands that build an EF model."""
+    g = p.add_argument_group("implant and EF contact (default: built-in implant, UHMWPE)")
+    g.add_argument("--femoral", type=Path, help="femoral-component surface STL")
+    g.add_argument("--insert", type=Path, help="tibial-insert articular-surface STL")
+    g.add_argument("--units", choices=("mm", "m"), help="units of the STL files (required with them)")
+    g.add_argument("--seat", action="store_true", help="seat the femoral component on the insert at full extension and use that as pose zero")
+    g.add_argument("--mirror", action="store_true", help="mirror a left implant to a right one (z -> -z)")
+    g.add_argument("--grid", default="63x35", help="EF elements per compartment, AP x ML (default 63x35)")
+    g.add_argument("--modulus-mpa", type=float, default=None, help="insert elastic modulus E (MPa, default 463)")
+    g.add_argument("--poisson", type=float, default=None, help="insert Poisson ratio (default 0.46)")
+    g.add_argument("--thickness-mm", type=float, default=None, help="elastic layer thickness h (mm)")
+    g.add_argument("--law", choices=("linear", "nonlinear"), default=None, help="EF pressure law")
+
+
+def contact_spec_from_args(args):
+    """The :class:`kneesim.contact.spec.ContactSpec` the implant/EF options describe."""
+    from kneesim.cli.main import CliError
+    from kneesim.contact.spec import ContactSpec, ImplantSpec
+
+    if (args.femoral is None) != (args.insert is None):
+        raise CliError("--femoral and --insert must be given together")
+    if args.femoral is not None:
+        if args.units is None:
+            raise CliError("--units mm|m is required with --femoral/--insert (no unit is guessed)")
+        for opt, path in (("--femoral", args.femoral), ("--insert", args.insert)):
+            if not Path(path).is_file():
+                raise CliError(f"{opt}: file not found: {path}")
+        implant = ImplantSpec(kind="files", femoral=str(Path(args.femoral).resolve()),
+                              insert=str(Path(args.insert).resolve()), units=args.units,
+                              seat=args.seat, mirror=args.mirror)
+    else:
+        implant = ImplantSpec()
+    try:
+        n, m = (int(v) for v in str(args.grid).lower().split("x"))
+        if n < 1 or m < 1:
+            raise ValueError
+    except ValueError:
+        raise CliError(f"--grid must look like 63x35 (elements AP x ML per compartment), got {args.grid!r}") from None
+    ef = {k: v for k, v in (("modulus_mpa", args.modulus_mpa), ("poisson", args.poisson),
+                            ("thickness_mm", args.thickness_mm), ("law", args.law)) if v is not None}
+    return ContactSpec(implant=implant, ef=ef, grid=(n, m))
