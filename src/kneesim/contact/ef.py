@@ -1,0 +1,266 @@
+"""The elastic-foundation (EF) contact model: pose in, element penetrations, pressures and loads out.
+
+The insert carries a thin elastic layer discretised into elements (an :class:`ElementGrid`: centre
+``c_i``, unit outward normal ``n_i``, area ``A_i``, insert frame, mm). At a pose, each element's
+penetration ``d_i`` is measured along its normal into the rigid femoral surface by ray casting: a
+ray starts at ``c_i - L n_i`` (``L`` = look-back distance, default the layer thickness ``h``) and
+runs along ``+n_i``; its first hit on the femoral mesh at distance ``t`` gives ``d_i = L - t``
+(``t > L``, or no hit: the femur is clear of that element). Pressure ``p_i`` follows from a law in
+:mod:`kneesim.contact.laws`, and acts along the element normal on the femur: ``F_i = p_i A_i n_i``
+(N), so compressive contact on a flat insert (``n = +y``) gives ``Fy > 0``. Torques are taken about
+the insert-frame origin, ``T = sum c_i x F_i`` (N mm). The physical contact point is
+``c_i - d_i n_i`` (on the femoral surface), but that differs from ``c_i`` only along ``F_i``, so
+the torque is identical for either choice.
+
+Ray casting uses embreex directly (one scene built once in the femoral frame; rays are moved into
+it each call with the inverse pose). trimesh's ``RayMeshIntersector`` wraps the same library but
+has no maximum ray distance and copies/rescales the rays each call; limiting each ray to
+``t <= L`` lets Embree reject far elements early (measured 0.6 ms -> 0.24 ms for 4410 rays vs 25k
+triangles). Hit distances are recomputed in float64 from the hit triangle's plane, since Embree
+works in float32.
+
+A ray that meets the femoral surface from behind (its origin is already inside the femur: the
+penetration exceeds ``L``) is counted in :attr:`ContactState.n_past_lookback` and given ``d = L``
+(a lower bound). The femoral mesh's face normals must point out of the component (toward the
+insert); the geometry loaders guarantee that.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
+
+from kneesim.contact.laws import (
+    DEFAULT_THICKNESS_MM,
+    UHMWPE_MODULUS_MPA,
+    UHMWPE_POISSON,
+    check_law,
+    foundation_modulus_mpa,
+    pressure_mpa,
+)
+from kneesim.geometry.grid import LATERAL, MEDIAL, ElementGrid
+from kneesim.geometry.pose import pose_to_transform
+
+
+@dataclass(frozen=True)
+class EFParameters:
+    """Material and discretisation parameters of the EF layer.
+
+    modulus_mpa: Young's modulus E (MPa). poisson: Poisson's ratio nu (-).
+    thickness_mm: layer thickness h (mm). law: ``"linear"`` or ``"nonlinear"``.
+    lookback_mm: how far below each element its ray starts (mm); None = ``thickness_mm``.
+    Penetrations beyond it cannot be measured (they are flagged, see :class:`ContactState`).
+    """
+
+    modulus_mpa: float = UHMWPE_MODULUS_MPA
+    poisson: float = UHMWPE_POISSON
+    thickness_mm: float = DEFAULT_THICKNESS_MM
+    law: str = "linear"
+    lookback_mm: float | None = None
+
+    def __post_init__(self):
+        foundation_modulus_mpa(self.modulus_mpa, self.poisson)  # validates E and nu
+        if not (np.isfinite(self.thickness_mm) and self.thickness_mm > 0):
+            raise ValueError(f"EF layer thickness_mm must be > 0, got {self.thickness_mm!r}")
+        check_law(self.law)
+        if self.lookback_mm is not None and not (
+            np.isfinite(self.lookback_mm) and self.lookback_mm > 0
+        ):
+            raise ValueError(f"EF lookback_mm must be > 0 or None, got {self.lookback_mm!r}")
+
+    @property
+    def foundation_modulus_mpa(self) -> float:
+        """K = (1 - nu) E / ((1 + nu)(1 - 2 nu)) (MPa)."""
+        return foundation_modulus_mpa(self.modulus_mpa, self.poisson)
+
+    @property
+    def lookback(self) -> float:
+        """Look-back distance L (mm) actually used."""
+        return float(self.thickness_mm if self.lookback_mm is None else self.lookback_mm)
+
+
+@dataclass(frozen=True, eq=False)
+class ContactState:
+    """Everything the EF model computes at one pose (insert frame, mm, N, N mm, MPa).
+
+    loads: (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N mm], insert on femur, torque about insert origin.
+    pressure_mpa: (n,) element pressures. penetration_mm: (n,) element penetrations (0 if clear).
+    n_in_contact: elements with p > 0. max_pressure_mpa: largest element pressure.
+    compartment_loads: (2, 6) loads carried by the medial (row 0) and lateral (row 1) elements;
+    they sum to ``loads``.
+    max_penetration_ratio: largest d / h (-); >= 1 means the femur went through the layer (see
+    :meth:`EFContactModel.max_penetration_ratio` for why it is a reliable alarm).
+    n_past_lookback: elements whose ray met the femoral surface from behind, i.e. whose
+    penetration exceeds the look-back distance L (d set to L). Only detectable where the
+    surface behind lies within L; a deep region is also always ringed by elements with d ~ L.
+    """
+
+    loads: np.ndarray
+    pressure_mpa: np.ndarray
+    penetration_mm: np.ndarray
+    n_in_contact: int
+    max_pressure_mpa: float
+    compartment_loads: np.ndarray
+    max_penetration_ratio: float
+    n_past_lookback: int
+
+
+def _check_grid(grid: ElementGrid) -> None:
+    n = grid.n_elements
+    for name, arr, shape in (
+        ("centers", grid.centers, (n, 3)),
+        ("normals", grid.normals, (n, 3)),
+        ("areas", grid.areas, (n,)),
+        ("compartment", grid.compartment, (n,)),
+    ):
+        if np.shape(arr) != shape:
+            raise ValueError(f"ElementGrid.{name} must have shape {shape}, got {np.shape(arr)}")
+    if n == 0:
+        raise ValueError("ElementGrid has no elements")
+    if not (np.all(np.isfinite(grid.centers)) and np.all(np.isfinite(grid.normals))):
+        raise ValueError("ElementGrid centers/normals contain non-finite values")
+    if not np.all(np.isfinite(grid.areas)) or np.any(grid.areas <= 0):
+        raise ValueError("ElementGrid.areas must be finite and > 0 mm^2")
+    norms = np.linalg.norm(grid.normals, axis=1)
+    if np.max(np.abs(norms - 1.0)) > 1e-6:
+        raise ValueError("ElementGrid.normals must be unit vectors")
+
+
+class EFContactModel:
+    """Elastic-foundation contact between a rigid femoral mesh and an EF layer on the insert.
+
+    femoral: femoral-component surface (femoral frame, mm), faces pointing out of the component.
+    grid: the insert's elements (insert frame, mm). params: :class:`EFParameters`.
+    Implements :class:`kneesim.contact.base.ContactModel`. Immutable after construction; safe to
+    pickle (the Embree scene is rebuilt on unpickling).
+    """
+
+    def __init__(self, femoral: trimesh.Trimesh, grid: ElementGrid, params: EFParameters = EFParameters()):
+        _check_grid(grid)
+        if len(femoral.faces) == 0:
+            raise ValueError("femoral mesh has no faces")
+        self.femoral = femoral
+        self.grid = grid
+        self.params = params
+        self._K = params.foundation_modulus_mpa
+        self._L = params.lookback
+        centers = np.ascontiguousarray(grid.centers, dtype=float)
+        normals = np.ascontiguousarray(grid.normals, dtype=float)
+        self._centers = centers
+        self._normals = normals
+        self._areas = np.ascontiguousarray(grid.areas, dtype=float)
+        self._medial = np.asarray(grid.compartment) == MEDIAL
+        self._origins = centers - self._L * normals  # ray origins, insert frame (mm)
+        # Embree works in float32: shift the scene to the mesh's box centre to keep precision.
+        verts = np.asarray(femoral.vertices, dtype=float)
+        self._shift = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
+        tris = np.asarray(femoral.triangles, dtype=float)
+        self._tri_v0 = tris[:, 0, :] - self._shift  # (m, 3) float64, shifted femoral frame
+        fn = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        fn_len = np.linalg.norm(fn, axis=1)
+        fn_len[fn_len == 0] = 1.0
+        self._tri_n = fn / fn_len[:, None]
+        self._scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(
+            scene=self._scene,
+            vertices=(verts - self._shift).astype(np.float32),
+            indices=np.asarray(femoral.faces, dtype=np.int32),
+        )
+        self._tfar = np.full(grid.n_elements, self._L, dtype=np.float32)
+
+    @classmethod
+    def from_implant(cls, implant, grid_shape: tuple[int, int] = (63, 35), params: EFParameters = EFParameters()):
+        """EF model of an :class:`kneesim.geometry.implant.Implant` with a ``grid_shape`` (AP x ML)
+        element grid on each compartment of its insert."""
+        from kneesim.geometry.grid import build_grid  # geometry builds grids; imported lazily
+
+        grid = build_grid(implant.insert, shape=tuple(grid_shape), split_z_mm=implant.split_z_mm)
+        return cls(implant.femoral, grid, params)
+
+    def __reduce__(self):
+        return (type(self), (self.femoral, self.grid, self.params))
+
+    @property
+    def n_elements(self) -> int:
+        return self.grid.n_elements
+
+    def _penetrations(self, pose):
+        """(idx (k,), d (k,) mm, n_back) of elements hit within the look-back distance."""
+        R, p = pose_to_transform(pose)
+        # femoral frame: x_f = R^T (x - p); rows: (x - p) @ R. Shift to the scene's centre.
+        origins = (self._origins - (p + R @ self._shift)) @ R
+        dirs = self._normals @ R
+        tri = self._scene.run(origins.astype(np.float32), dirs.astype(np.float32), dists=self._tfar)
+        idx = np.flatnonzero(tri >= 0)
+        if idx.size == 0:
+            return idx, np.zeros(0), 0
+        tri = tri[idx]
+        fn = self._tri_n[tri]
+        denom = np.einsum("ij,ij->i", dirs[idx], fn)
+        t = np.einsum("ij,ij->i", self._tri_v0[tri] - origins[idx], fn) / np.where(denom == 0, -1.0, denom)
+        back = denom >= 0  # ray meets the surface from inside the femur: deeper than L
+        d = np.where(back, self._L, np.clip(self._L - t, 0.0, None))
+        keep = d > 0
+        return idx[keep], d[keep], int(np.count_nonzero(back))
+
+    def _element_forces(self, idx, d):
+        p = pressure_mpa(d, self._K, self.params.thickness_mm, self.params.law)
+        f = (p * self._areas[idx])[:, None] * self._normals[idx]  # (k, 3) N
+        m = np.cross(self._centers[idx], f)  # (k, 3) N mm about the insert origin
+        return p, f, m
+
+    def loads(self, pose) -> np.ndarray:
+        """Loads (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N mm] of the insert on the femur at ``pose``
+        (6,) [xt, yt, zt mm, xr, yr, zr deg]; insert frame, torque about the insert origin.
+        Raises :class:`kneesim.geometry.pose.PoseError` for a bad pose."""
+        idx, d = self._penetrations(pose)[:2]
+        out = np.zeros(6)
+        if idx.size:
+            _, f, m = self._element_forces(idx, d)
+            out[:3] = f.sum(axis=0)
+            out[3:] = m.sum(axis=0)
+        return out
+
+    def max_penetration_ratio(self, pose) -> float:
+        """Largest element penetration over layer thickness, d / h (-), at ``pose`` (6,) [mm, deg].
+
+        >= 1 means the femur went through the layer. Penetrations past the look-back distance L
+        cannot be measured, but the elements around such a region have d close to L, so with
+        L = h (default) the ratio approaches 1 before any element is lost (to grid resolution).
+        """
+        d = self._penetrations(pose)[1]
+        return float(d.max() / self.params.thickness_mm) if d.size else 0.0
+
+    def evaluate(self, pose) -> ContactState:
+        """Full :class:`ContactState` at ``pose`` (6,) [mm, deg]: loads, pressure map,
+        penetrations, per-compartment loads and layer-overrun diagnostics."""
+        idx, d, n_back = self._penetrations(pose)
+        n = self.n_elements
+        pressure = np.zeros(n)
+        penetration = np.zeros(n)
+        comp = np.zeros((2, 6))
+        total = np.zeros(6)
+        if idx.size:
+            p, f, m = self._element_forces(idx, d)
+            pressure[idx] = p
+            penetration[idx] = d
+            fm = np.hstack([f, m])
+            med = self._medial[idx]
+            comp[MEDIAL] = fm[med].sum(axis=0)
+            comp[LATERAL] = fm[~med].sum(axis=0)
+            total[:3] = f.sum(axis=0)  # summed as in loads(), so the two agree bit for bit
+            total[3:] = m.sum(axis=0)
+        return ContactState(
+            loads=total,
+            pressure_mpa=pressure,
+            penetration_mm=penetration,
+            n_in_contact=int(np.count_nonzero(pressure > 0)),
+            max_pressure_mpa=float(pressure.max()),
+            compartment_loads=comp,
+            max_penetration_ratio=float(penetration.max() / self.params.thickness_mm),
+            n_past_lookback=n_back,
+        )

@@ -1,0 +1,277 @@
+"""Elastic-foundation contact: closed forms, conservation, symmetry, convergence, bad input.
+
+The "femur" of the analytic tests is an icosphere of radius R (subdivision 7, 327k faces): its
+facets lie inside the true sphere by at most ~e^2/(8R) (e = edge), which lowers the force by
+~0.05 % for R = 10 mm, d = 0.5 mm - far below the 1 % tolerances used here.
+"""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.integrate import quad
+
+from kneesim.contact.base import ContactModel
+from kneesim.contact.ef import EFContactModel, EFParameters
+from kneesim.contact.laws import foundation_modulus_mpa, pressure_mpa
+from kneesim.geometry.grid import LATERAL, MEDIAL, ElementGrid
+from kneesim.geometry.pose import PoseError, pose_rotation
+
+R_MM = 10.0  # sphere radius
+D_MM = 0.5  # penetration depth of the sphere's lowest point
+PATCH_MM = 2.0 * np.sqrt(2.0 * R_MM * D_MM - D_MM**2)  # contact patch diameter (6.2 mm)
+
+
+def flat_grid(size_mm: float, n: int) -> ElementGrid:
+    """n x n square elements on the plane y = 0 (normals +y), centred on the origin; medial z < 0."""
+    h = size_mm / n
+    x = (np.arange(n) + 0.5) * h - size_mm / 2
+    X, Z = np.meshgrid(x, x, indexing="ij")
+    centers = np.column_stack([X.ravel(), np.zeros(X.size), Z.ravel()])
+    normals = np.tile([0.0, 1.0, 0.0], (X.size, 1))
+    comp = np.where(centers[:, 2] < 0, MEDIAL, LATERAL)
+    return ElementGrid(centers, normals, np.full(X.size, h * h), comp, (n, n))
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return trimesh.creation.icosphere(subdivisions=7, radius=R_MM)
+
+
+def k_n_per_mm3(params: EFParameters) -> float:
+    return foundation_modulus_mpa(params.modulus_mpa, params.poisson) / params.thickness_mm
+
+
+def sphere_force_linear(params: EFParameters, R: float, d: float) -> float:
+    return np.pi * k_n_per_mm3(params) * (R * d**2 - d**3 / 3.0)
+
+
+def sphere_force_quad(params: EFParameters, R: float, d: float) -> float:
+    """Integral of p(d(r)) 2 pi r dr over the circular patch, d(r) = d - R + sqrt(R^2 - r^2)."""
+    K = foundation_modulus_mpa(params.modulus_mpa, params.poisson)
+    a = np.sqrt(2 * R * d - d * d)
+
+    def integrand(r):
+        dr = d - R + np.sqrt(R * R - r * r)
+        return float(pressure_mpa(dr, K, params.thickness_mm, params.law)) * 2 * np.pi * r
+
+    return quad(integrand, 0.0, a, epsabs=0, epsrel=1e-10)[0]
+
+
+def test_foundation_modulus_and_laws():
+    K = foundation_modulus_mpa(463.0, 0.46)
+    assert K == pytest.approx(0.54 * 463.0 / (1.46 * 0.08))
+    d = np.array([-1.0, 0.0, 0.4, 4.0])
+    np.testing.assert_allclose(pressure_mpa(d, K, 8.0, "linear"), [0, 0, K * 0.05, K * 0.5])
+    np.testing.assert_allclose(pressure_mpa(d, K, 8.0, "nonlinear"), [0, 0, -K * np.log(0.95), -K * np.log(0.5)])
+    # past the layer: finite, capped, larger than anything inside it
+    past = pressure_mpa(np.array([8.0, 20.0]), K, 8.0, "nonlinear")
+    assert np.all(np.isfinite(past)) and np.all(past > -K * np.log(0.01))
+    with pytest.raises(ValueError, match="Poisson"):
+        foundation_modulus_mpa(463.0, 0.5)
+    with pytest.raises(ValueError, match="law"):
+        pressure_mpa(d, K, 8.0, "cubic")
+    with pytest.raises(ValueError, match="thickness"):
+        EFParameters(thickness_mm=0.0)
+
+
+def test_sphere_linear_matches_closed_form(sphere):
+    n = 20
+    grid = flat_grid(8.0, n)
+    assert PATCH_MM / (8.0 / n) >= 15  # the patch spans >= 15 elements
+    params = EFParameters()
+    model = EFContactModel(sphere, grid, params)
+    assert isinstance(model, ContactModel)
+    F = model.loads([0.0, R_MM - D_MM, 0.0, 0.0, 0.0, 0.0])
+    expected = sphere_force_linear(params, R_MM, D_MM)
+    assert F[1] == pytest.approx(expected, rel=0.01)
+    # a flat layer pushes only along +y; a centred sphere gives no torque
+    assert abs(F[0]) + abs(F[2]) < 1e-9 * F[1]
+    assert np.all(np.abs(F[3:]) < 1e-6 * F[1] * 8.0)
+    # the pressure under the lowest point is K d / h
+    state = model.evaluate([0.0, R_MM - D_MM, 0.0, 0.0, 0.0, 0.0])
+    assert state.max_pressure_mpa == pytest.approx(params.foundation_modulus_mpa * D_MM / 8.0, rel=0.01)
+    assert state.max_penetration_ratio == pytest.approx(D_MM / 8.0, rel=0.01)
+    np.testing.assert_array_equal(state.loads, F)
+
+
+def test_sphere_nonlinear_matches_quadrature(sphere):
+    # a thin layer so that d/h = 0.5 and the two laws differ by ~15 %
+    params = EFParameters(thickness_mm=1.0, law="nonlinear")
+    model = EFContactModel(sphere, flat_grid(8.0, 24), params)
+    F = model.loads([0.0, R_MM - D_MM, 0.0, 0.0, 0.0, 0.0])[1]
+    expected = sphere_force_quad(params, R_MM, D_MM)
+    linear = sphere_force_linear(params, R_MM, D_MM)
+    assert abs(expected / linear - 1) > 0.1  # the test can tell the laws apart
+    assert F == pytest.approx(expected, rel=0.01)
+
+
+def test_translation_in_plane_keeps_fy_and_torque_is_r_cross_f(sphere):
+    model = EFContactModel(sphere, flat_grid(24.0, 72), EFParameters())
+    F0 = model.loads([0.0, R_MM - D_MM, 0.0, 0.0, 0.0, 0.0])
+    for x0, z0 in ((3.7, 0.0), (0.0, -5.2), (-6.1, 4.3)):
+        F = model.loads([x0, R_MM - D_MM, z0, 0.0, 0.0, 0.0])
+        assert F[1] == pytest.approx(F0[1], rel=0.005)
+        expected_T = np.cross([x0, 0.0, z0], F[:3])  # force acts through the patch centre
+        np.testing.assert_allclose(F[3:], expected_T, rtol=0, atol=0.002 * F[1] * np.hypot(x0, z0))
+
+
+def test_rotation_about_femoral_origin(sphere):
+    """A sphere whose centre is off the femoral origin, placed by a rotated pose, loads the layer
+    exactly as the same sphere placed by translation alone."""
+    centre_f = np.array([4.0, 20.0, -3.0])
+    offset_sphere = sphere.copy()
+    offset_sphere.apply_translation(centre_f)
+    model = EFContactModel(offset_sphere, flat_grid(16.0, 48), EFParameters())
+    target = np.array([1.5, R_MM - D_MM, -2.0])  # sphere centre in the insert frame
+    rot = (7.0, -12.0, 25.0)
+    p = target - pose_rotation(*rot) @ centre_f
+    F_rot = model.loads([*p, *rot])
+    F_tr = model.loads([*(target - centre_f), 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(F_rot, F_tr, rtol=0, atol=0.003 * F_tr[1] * 10.0)
+    assert F_rot[1] == pytest.approx(sphere_force_linear(EFParameters(), R_MM, D_MM), rel=0.01)
+
+
+def test_compartments_split_and_sum(sphere):
+    model = EFContactModel(sphere, flat_grid(12.0, 36), EFParameters())
+    centred = model.evaluate([0.0, R_MM - D_MM, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(centred.compartment_loads.sum(axis=0), centred.loads, atol=1e-9)
+    assert centred.compartment_loads[MEDIAL, 1] == pytest.approx(centred.compartment_loads[LATERAL, 1], rel=1e-3)
+    lateral = model.evaluate([0.0, R_MM - D_MM, 4.5, 0.0, 0.0, 0.0])  # patch radius 3.1 mm
+    assert lateral.compartment_loads[MEDIAL, 1] == 0.0 and lateral.compartment_loads[LATERAL, 1] > 0
+
+
+def test_grid_refinement_converges(sphere):
+    """RMS error over random in-plane offsets (so patch/grid alignment does not decide) falls
+    with every doubling of the grid."""
+    params = EFParameters()
+    expected = sphere_force_linear(params, R_MM, D_MM)
+    offsets = np.random.default_rng(1).uniform(-0.5, 0.5, (6, 2))
+    errors = []
+    for n in (4, 8, 16, 32):
+        model = EFContactModel(sphere, flat_grid(8.0, n), params)
+        e = [model.loads([ox, R_MM - D_MM, oz, 0, 0, 0])[1] / expected - 1 for ox, oz in offsets]
+        errors.append(float(np.sqrt(np.mean(np.square(e)))))
+    assert all(a > b for a, b in zip(errors, errors[1:])), errors
+    assert errors[-1] < 0.002
+
+
+def test_no_contact_and_look_back(sphere):
+    model = EFContactModel(sphere, flat_grid(8.0, 16), EFParameters())
+    clear = model.evaluate([0.0, R_MM + 0.01, 0.0, 0.0, 0.0, 0.0])
+    assert np.all(clear.loads == 0) and clear.n_in_contact == 0 and clear.max_pressure_mpa == 0
+    # a short look-back: elements deeper than it are not measured, but those around the deep
+    # region are at ~L, so the ratio alarm still sees L / h
+    short = EFContactModel(sphere, flat_grid(8.0, 32), EFParameters(lookback_mm=0.2))
+    st = short.evaluate([0.0, R_MM - D_MM, 0.0, 0.0, 0.0, 0.0])
+    assert st.max_penetration_ratio == pytest.approx(0.2 / 8.0, rel=0.05)
+    assert short.max_penetration_ratio([0.0, R_MM - D_MM, 0.0, 0.0, 0.0, 0.0]) == st.max_penetration_ratio
+
+
+def test_past_look_back_is_flagged():
+    """Penetration deeper than the look-back distance L cannot be measured; show both alarms."""
+    # An open cap (like a femoral contact surface) pushed 1.5 mm into a layer with L = 1 mm:
+    # the central rays start above the cap and see nothing, but the ring around them is at ~L.
+    cap = trimesh.creation.icosphere(subdivisions=5, radius=R_MM)
+    cap.update_faces(cap.triangles_center[:, 1] < -R_MM + 3.0)  # lowest 3 mm of the sphere
+    cap.remove_unreferenced_vertices()
+    model = EFContactModel(cap, flat_grid(8.0, 32), EFParameters(lookback_mm=1.0))
+    st = model.evaluate([0.0, R_MM - 1.5, 0.0, 0.0, 0.0, 0.0])
+    assert st.max_penetration_ratio == pytest.approx(1.0 / 8.0, rel=0.05)
+    # A closed body whose far side lies within L: rays from inside it meet a face from behind.
+    small = trimesh.creation.icosphere(subdivisions=4, radius=0.3)
+    tiny = EFContactModel(small, flat_grid(2.0, 20), EFParameters(lookback_mm=1.0))
+    shallow = tiny.evaluate([0.0, 0.2, 0.0, 0.0, 0.0, 0.0])
+    assert shallow.n_past_lookback == 0 and shallow.n_in_contact > 0
+    deep = tiny.evaluate([0.0, -1.0, 0.0, 0.0, 0.0, 0.0])  # centre at the ray origins' depth
+    assert deep.n_past_lookback > 0 and deep.max_penetration_ratio == pytest.approx(1.0 / 8.0)
+
+
+@pytest.mark.parametrize(
+    "pose, match",
+    [
+        ([0, 0, 0, 0, np.nan, 0], "yr"),
+        ([0, 0, 0, 0, 0], r"shape \(5,\)"),
+        (np.zeros((2, 6)), "shape"),
+        ("abc", "6 numbers"),
+        ([0, np.inf, 0, 0, 0, 0], "yt"),
+    ],
+)
+def test_bad_pose_rejected(sphere, pose, match):
+    model = EFContactModel(sphere, flat_grid(4.0, 4), EFParameters())
+    with pytest.raises(PoseError, match=match):
+        model.loads(pose)
+    with pytest.raises(PoseError, match=match):
+        model.evaluate(pose)
+
+
+def test_bad_grid_rejected(sphere):
+    g = flat_grid(4.0, 4)
+    bad = ElementGrid(g.centers, 2 * g.normals, g.areas, g.compartment, g.shape)
+    with pytest.raises(ValueError, match="unit"):
+        EFContactModel(sphere, bad)
+    bad = ElementGrid(g.centers, g.normals, -g.areas, g.compartment, g.shape)
+    with pytest.raises(ValueError, match="areas"):
+        EFContactModel(sphere, bad)
+
+
+def test_pickle_round_trip(sphere):
+    model = EFContactModel(sphere, flat_grid(8.0, 16), EFParameters(law="nonlinear"))
+    clone = pickle.loads(pickle.dumps(model))
+    pose = [0.3, R_MM - D_MM, -0.2, 1.0, 2.0, 3.0]
+    np.testing.assert_array_equal(clone.loads(pose), model.loads(pose))
+
+
+# --- implants (need the geometry package) -------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def builtin_model():
+    parametric = pytest.importorskip("kneesim.geometry.parametric", reason="built-in implant not built yet")
+    pytest.importorskip("kneesim.geometry.grid").build_grid  # noqa: B018
+    implant = parametric.builtin_implant()
+    return EFContactModel.from_implant(implant, grid_shape=(63, 35))
+
+
+def test_builtin_pure_compression_symmetric(builtin_model):
+    prev = 0.0
+    for yt in (-0.05, -0.1, -0.2, -0.3):
+        st = builtin_model.evaluate([0.0, yt, 0.0, 0.0, 0.0, 0.0])
+        F = st.loads
+        assert F[1] > prev  # Fy grows with compression
+        prev = F[1]
+        med, lat = st.compartment_loads[MEDIAL], st.compartment_loads[LATERAL]
+        assert med[1] > 0 and lat[1] > 0
+        assert med[1] == pytest.approx(lat[1], rel=0.01)
+        assert abs(F[2]) < 0.005 * F[1]  # Fz
+        arm = 25.0  # mm, of the order of the condyle half-spacing: torque scale
+        assert abs(F[3]) < 0.005 * F[1] * arm  # Tx
+        assert abs(F[4]) < 0.005 * F[1] * arm  # Ty
+    assert builtin_model.loads(np.zeros(6))[1] < 0.02 * prev  # pose zero just touches
+
+
+def test_real_implant_loads_and_seats(dm_dir):
+    mesh_io = pytest.importorskip("kneesim.geometry.mesh_io", reason="mesh loader not built yet")
+    implant = mesh_io.load_implant(
+        dm_dir / "femoral_component_contact.stl", dm_dir / "tibial_insert_contact.stl", units="m", seat=True
+    )
+    model = EFContactModel.from_implant(implant, grid_shape=(63, 35))
+    assert model.loads(np.zeros(6))[1] < 100.0  # seated: (nearly) just touching
+    st = model.evaluate([0.0, -0.15, 0.0, 0.0, 0.0, 0.0])
+    assert 100.0 < st.loads[1] < 5000.0, st.loads
+    assert st.compartment_loads[MEDIAL, 1] > 0.1 * st.loads[1]
+    assert st.compartment_loads[LATERAL, 1] > 0.1 * st.loads[1]
+
+
+@pytest.fixture(scope="module")
+def dm_dir():
+    """The shared real CR implant (same as tests/conftest.py's, kept here while that is absent)."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grand_challenge_dm"
+    if not path.is_dir():
+        pytest.skip(f"real implant folder {path} is absent")
+    return path
