@@ -1,0 +1,104 @@
+"""A closed-form contact model for tests: two spheres on a linear elastic-foundation layer.
+
+Its one job is to make the surrogate pipeline (static analyses, screening, Kriging, resume)
+testable in seconds, with loads that depend on all six pose parameters in a smooth, knee-like
+way. It is NOT the EF model of :mod:`kneesim.contact.ef` and is not meant for studies.
+
+Geometry (femoral frame, mm): two spherical condyles of radius ``R`` with centres at
+``(0, 0, -c)`` (medial) and ``(0, 0, +c)`` (lateral), so the femoral origin lies on the line
+through both centres (a flexion axis: ``zr`` alone moves nothing). At pose zero both spheres
+just touch the layer surface, which passes through ``y = -R`` under each centre.
+
+Each sphere runs in a shallow guide (the insert's dish): the layer surface under a sphere whose
+centre sits at ``(x, z)`` in the insert frame is raised by
+``s = x^2 / (2 rho_x) + (z - z0)^2 / (2 rho_z)`` (``z0 = -c`` or ``+c``; ``rho_x``, ``rho_z`` the
+radii of the path a sphere's centre follows in a conforming dish). Its penetration is
+``d = s - (y + R) + R`` with ``y`` the centre's height, i.e. ``d = s - y``. The normal force is the
+exact EF result for a sphere on a flat linear layer (docs of issue 2),
+
+    ``N = pi k (R d^2 - d^3 / 3)``, ``k = K / h``, ``K = (1 - nu) E / ((1 + nu)(1 - 2 nu))``,
+
+directed along the local guide normal ``n ~ (-x / rho_x, 1, -(z - z0) / rho_z)`` (small-slope
+approximation), so a displaced sphere feels a restoring force ``N`` times the slope. The force
+acts at the contact point ``centre - R n`` (insert frame), which gives the torques about the
+insert origin. Loads are ``[Fx, Fy, Fz, Tx, Ty, Tz]`` (N, N·mm) of the insert on the femur,
+insert frame (docs/conventions.md); compression (``yt < 0``) gives ``Fy > 0``.
+
+Only the normal-force law is an exact solution; the guide is a smooth, conservative-looking
+stand-in for conformity. The model is a plain frozen dataclass, so it pickles to worker processes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from kneesim.geometry.pose import pose_rotation, validate_pose
+
+
+@dataclass(frozen=True)
+class TwoSphereFoundation:
+    """Two spheres on a linear EF layer (see the module docstring).
+
+    radius_mm: condyle radius R (mm). half_spacing_mm: ML half-distance c between condyle
+    centres (mm). modulus_mpa, poisson: layer E (MPa) and nu (-). thickness_mm: layer h (mm).
+    guide_ap_mm, guide_ml_mm: radii rho_x, rho_z (mm) of the centre path in the dish.
+    """
+
+    radius_mm: float = 38.0
+    half_spacing_mm: float = 26.0
+    modulus_mpa: float = 463.0
+    poisson: float = 0.46
+    thickness_mm: float = 8.0
+    guide_ap_mm: float = 60.0
+    guide_ml_mm: float = 80.0
+
+    def __post_init__(self):
+        for name, value in asdict(self).items():
+            if not (math.isfinite(value) and value > 0) and name != "poisson":
+                raise ValueError(f"TwoSphereFoundation.{name} must be a finite number > 0, got {value!r}")
+        if not 0.0 <= self.poisson < 0.5:
+            raise ValueError(f"TwoSphereFoundation.poisson must be in [0, 0.5), got {self.poisson!r}")
+
+    @property
+    def stiffness_n_per_mm3(self) -> float:
+        """k = K / h (N/mm^3)."""
+        nu = self.poisson
+        K = (1.0 - nu) * self.modulus_mpa / ((1.0 + nu) * (1.0 - 2.0 * nu))
+        return K / self.thickness_mm
+
+    def sphere_force(self, depth_mm) -> np.ndarray:
+        """Normal force (N) of one sphere pressed ``depth_mm`` (any shape) into the layer:
+        ``pi k (R d^2 - d^3/3)`` for d > 0, else 0."""
+        d = np.clip(np.asarray(depth_mm, dtype=float), 0.0, None)
+        return math.pi * self.stiffness_n_per_mm3 * (self.radius_mm * d**2 - d**3 / 3.0)
+
+    def _centres_and_depths(self, pose):
+        q = validate_pose(pose)
+        R = pose_rotation(q[3], q[4], q[5])
+        c = self.half_spacing_mm
+        z0 = np.array([-c, c])
+        centres = q[:3] + (R @ np.array([[0.0, 0.0, -c], [0.0, 0.0, c]]).T).T  # (2, 3) insert frame
+        dz = centres[:, 2] - z0
+        lift = centres[:, 0] ** 2 / (2 * self.guide_ap_mm) + dz**2 / (2 * self.guide_ml_mm)
+        depth = lift - centres[:, 1]
+        return centres, dz, depth
+
+    def max_penetration_ratio(self, pose) -> float:
+        """Largest penetration over layer thickness d / h (-) at ``pose``; >= 1: through the layer."""
+        return float(np.max(self._centres_and_depths(pose)[2]) / self.thickness_mm)
+
+    def loads(self, pose) -> np.ndarray:
+        """Loads (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at ``pose`` (6,) [xt, yt, zt mm, xr, yr, zr deg]."""
+        centres, dz, depth = self._centres_and_depths(pose)
+        N = self.sphere_force(depth)  # (2,) N
+        n = np.stack([-centres[:, 0] / self.guide_ap_mm, np.ones(2), -dz / self.guide_ml_mm], axis=1)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        f = N[:, None] * n  # (2, 3) N on the femur
+        points = centres - self.radius_mm * n  # contact points, insert frame (mm)
+        out = np.empty(6)
+        out[:3] = f.sum(axis=0)
+        out[3:] = np.cross(points, f).sum(axis=0)
+        return out
