@@ -80,9 +80,12 @@ def test_periodic_values_and_derivatives_across_wrap(prof):
     d_before, d_after = prof.flexion(1.0 - eps), prof.flexion(1.0 + eps)
     np.testing.assert_allclose(d_before[1], d_after[1], rtol=1e-5, atol=1e-3)
     np.testing.assert_allclose(d_before[2], d_after[2], rtol=1e-4, atol=1.0)
-    # every channel's slope is continuous across the wrap too (splines are periodic C2)
-    for s in prof._splines:
-        assert s(100.0 - 1e-9, 1) == pytest.approx(s(1e-9, 1), rel=1e-5, abs=1e-6)
+    # every channel's slope is continuous across the wrap too (one-sided differences agree)
+    h = 1e-5
+    left = (np.array(prof.at(1.0)) - np.array(prof.at(1.0 - h))) / h
+    right = (np.array(prof.at(1.0 + h)) - np.array(prof.at(1.0))) / h
+    scale = np.abs(np.array(prof.at(T)).T[1:] - np.array(prof.at(T)).T[:-1]).max(axis=0) / (T[1] - T[0])
+    assert np.all(np.abs(left - right) <= 1e-3 * scale), (left, right, scale)
 
 
 def test_flexion_derivatives_match_finite_differences(prof):
@@ -105,6 +108,11 @@ def test_period_scales_time_derivatives(prof):
 
 def test_scalar_and_array_shapes(prof):
     assert all(isinstance(v, float) for v in prof.at(0.3))
+    # the scalar fast path and the vectorised spline agree, including negative and late times
+    t = np.array([-1.37, -1e-15, 0.0, 0.004, 0.5, 0.99999, 1.0, 2.25, 7.8])
+    np.testing.assert_allclose(np.array([prof.at(x) for x in t]).T, prof.at(t), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(np.array([prof.flexion(x) for x in t]).T, prof.flexion(t), rtol=1e-12,
+                               atol=1e-7)
     grid = np.zeros((3, 4))
     assert all(v.shape == (3, 4) for v in prof.flexion(grid))
 

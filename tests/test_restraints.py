@@ -77,7 +77,11 @@ def test_none_and_lookup():
 
 
 def test_scalar_in_scalar_out_and_validation():
-    assert isinstance(ISO_14243_1_2009_CR.ap_force_N(4.0), float)
+    r = ISO_14243_1_2009_CR
+    assert isinstance(r.ap_force_N(4.0), float)
+    x = np.array([-7.0, -2.5, -1.0, 0.0, 2.0, 2.6, 9.0])
+    np.testing.assert_allclose([r.ap_force_N(float(v)) for v in x], r.ap_force_N(x))  # fast path
+    np.testing.assert_allclose([r.ie_torque_Nmm(float(v)) for v in 3 * x], r.ie_torque_Nmm(3 * x))
     assert ISO_14243_1_2009_CR.ap_force_N(np.zeros((2, 3))).shape == (2, 3)
     with pytest.raises(ValueError, match="ap_dead_band_mm"):
         Restraint(1.0, 1.0, -1.0, 1.0, 0.0, name="bad", source="test")

@@ -27,6 +27,7 @@ derivatives scaled by ``100 / period_s``.
 
 from __future__ import annotations
 
+import bisect
 import csv
 import math
 from dataclasses import dataclass, field
@@ -89,7 +90,9 @@ class LoadProfile:
     name: str
     source: str
     period_s: float = 1.0
-    _splines: tuple = field(init=False, repr=False)
+    _spline: CubicSpline = field(init=False, repr=False)
+    _knots: list = field(init=False, repr=False)
+    _coef: list = field(init=False, repr=False)
 
     def __post_init__(self):
         where = f"load profile {self.name!r}"
@@ -114,8 +117,14 @@ class LoadProfile:
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         x = closed["percent_cycle"]
-        splines = tuple(CubicSpline(x, closed[name], bc_type="periodic") for name in CHANNELS)
-        object.__setattr__(self, "_splines", splines)
+        # One vector-valued spline: a call evaluates all four channels at once.
+        spline = CubicSpline(x, np.column_stack([closed[n] for n in CHANNELS]), bc_type="periodic")
+        object.__setattr__(self, "_spline", spline)
+        # The same piecewise cubics as plain floats for the scalar fast path: the simulator asks
+        # for one time per right-hand side, where numpy/scipy call overhead (~45 us) would
+        # rival a surrogate contact evaluation.
+        object.__setattr__(self, "_knots", spline.x.tolist())
+        object.__setattr__(self, "_coef", np.moveaxis(spline.c, 0, -1).tolist())  # [interval][channel][4]
         object.__setattr__(self, "period_s", float(self.period_s))
 
     def percent(self, t_s) -> np.ndarray:
@@ -128,18 +137,31 @@ class LoadProfile:
         Returns ``(flexion_deg, axial_force_N, ap_force_N, ie_torque_Nm)``, each shaped like
         ``t_s`` (floats for a scalar ``t_s``).
         """
-        p = self.percent(t_s)
-        return tuple(_shaped(s(p)) for s in self._splines)
+        if np.ndim(t_s) == 0:
+            i, d = self._locate(float(t_s))
+            return tuple(((c0 * d + c1) * d + c2) * d + c3 for c0, c1, c2, c3 in self._coef[i])
+        v = self._spline(self.percent(t_s))
+        return tuple(v[..., k] for k in range(len(CHANNELS)))
 
     def flexion(self, t_s):
         """Prescribed flexion at ``t_s`` (s): ``(deg, deg/s, deg/s^2)``, each shaped like ``t_s``.
 
         The spline is C2 and periodic, so the derivatives are continuous across cycles.
         """
-        p = self.percent(t_s)
-        s = self._splines[0]
         rate = 100.0 / self.period_s  # d(percent)/dt, %/s
-        return _shaped(s(p)), _shaped(s(p, 1) * rate), _shaped(s(p, 2) * rate**2)
+        if np.ndim(t_s) == 0:
+            i, d = self._locate(float(t_s))
+            c0, c1, c2, c3 = self._coef[i][0]
+            return (((c0 * d + c1) * d + c2) * d + c3, ((3.0 * c0 * d + 2.0 * c1) * d + c2) * rate,
+                    (6.0 * c0 * d + 2.0 * c1) * rate * rate)
+        p = self.percent(t_s)
+        return tuple(self._spline(p, n)[..., 0] * rate**n for n in range(3))
+
+    def _locate(self, t: float) -> tuple[int, float]:
+        """(spline interval, offset in %) of scalar time ``t`` s."""
+        p = (t / self.period_s) % 1.0 * 100.0
+        i = min(bisect.bisect_right(self._knots, p) - 1, len(self._knots) - 2)
+        return i, p - self._knots[i]
 
     def with_period(self, period_s: float) -> "LoadProfile":
         """The same curves over a cycle of ``period_s`` s."""
@@ -156,10 +178,6 @@ class LoadProfile:
             arr = getattr(self, name)
             out[f"{name}_range"] = [float(arr.min()), float(arr.max())]
         return out
-
-
-def _shaped(a: np.ndarray):
-    return float(a) if np.ndim(a) == 0 else a
 
 
 def _check_percent(pct: np.ndarray, where: str, row_offset: int, rows=None) -> None:

@@ -62,6 +62,10 @@ class Restraint:
     def ap_force_N(self, tibial_ap_mm):
         """Restoring AP force (N, on the tibial carriage along +x) for AP displacement
         ``tibial_ap_mm`` (mm, > 0 anterior); scalar or array (same shape back)."""
+        if isinstance(tibial_ap_mm, (int, float)):  # scalar fast path (one call per ODE right-hand side)
+            x = float(tibial_ap_mm)
+            k = self.ap_anterior_N_per_mm if x > 0.0 else self.ap_posterior_N_per_mm
+            return -k * math.copysign(max(abs(x) - self.ap_dead_band_mm, 0.0), x)
         x = np.asarray(tibial_ap_mm, dtype=float)
         k = np.where(x > 0.0, self.ap_anterior_N_per_mm, self.ap_posterior_N_per_mm)
         return _shaped(-k * _beyond(x, self.ap_dead_band_mm))
@@ -69,6 +73,9 @@ class Restraint:
     def ie_torque_Nmm(self, tibial_ie_deg):
         """Restoring IE torque (N·mm, on the tibial carriage about +y) for IE rotation
         ``tibial_ie_deg`` (deg, > 0 internal); scalar or array (same shape back)."""
+        if isinstance(tibial_ie_deg, (int, float)):
+            a = float(tibial_ie_deg)
+            return -self.ie_Nmm_per_deg * math.copysign(max(abs(a) - self.ie_dead_band_deg, 0.0), a)
         a = np.asarray(tibial_ie_deg, dtype=float)
         return _shaped(-self.ie_Nmm_per_deg * _beyond(a, self.ie_dead_band_deg))
 
