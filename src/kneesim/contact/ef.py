@@ -155,6 +155,14 @@ class EFContactModel:
         self._areas = np.ascontiguousarray(grid.areas, dtype=float)
         self._medial = np.asarray(grid.compartment) == MEDIAL
         self._origins = centers - self._L * normals  # ray origins, insert frame (mm)
+        # Embree's float32 copies of the rays; exact float64 hit distances are recomputed for
+        # the few rays that hit.
+        self._origins32 = self._origins.astype(np.float32)
+        self._normals32 = normals.astype(np.float32)
+        # Load of a unit pressure on each element: [A n, c x A n] (n, 6), N/MPa and N mm/MPa;
+        # the loads are then one small product with the pressures of the elements in contact.
+        an = self._areas[:, None] * normals
+        self._unit_loads = np.hstack([an, np.cross(centers, an)])
         # Embree works in float32: shift the scene to the mesh's box centre to keep precision.
         verts = np.asarray(femoral.vertices, dtype=float)
         self._shift = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
@@ -191,39 +199,35 @@ class EFContactModel:
     def _penetrations(self, pose):
         """(idx (k,), d (k,) mm, n_back) of elements hit within the look-back distance."""
         R, p = pose_to_transform(pose)
-        # femoral frame: x_f = R^T (x - p); rows: (x - p) @ R. Shift to the scene's centre.
-        origins = (self._origins - (p + R @ self._shift)) @ R
-        dirs = self._normals @ R
-        tri = self._scene.run(origins.astype(np.float32), dirs.astype(np.float32), dists=self._tfar)
+        # femoral frame: x_f = R^T (x - p); as rows: (x - p) @ R; then shift to the scene centre.
+        q = p + R @ self._shift
+        R32 = R.astype(np.float32)
+        origins32 = self._origins32 @ R32 - (q @ R).astype(np.float32)
+        tri = self._scene.run(origins32, self._normals32 @ R32, dists=self._tfar)
         idx = np.flatnonzero(tri >= 0)
         if idx.size == 0:
             return idx, np.zeros(0), 0
         tri = tri[idx]
         fn = self._tri_n[tri]
-        denom = np.einsum("ij,ij->i", dirs[idx], fn)
-        t = np.einsum("ij,ij->i", self._tri_v0[tri] - origins[idx], fn) / np.where(denom == 0, -1.0, denom)
+        origins = (self._origins[idx] - q) @ R  # float64, shifted femoral frame
+        denom = np.einsum("ij,ij->i", self._normals[idx] @ R, fn)
+        t = np.einsum("ij,ij->i", self._tri_v0[tri] - origins, fn) / np.where(denom == 0, -1.0, denom)
         back = denom >= 0  # ray meets the surface from inside the femur: deeper than L
-        d = np.where(back, self._L, np.clip(self._L - t, 0.0, None))
+        d = np.where(back, self._L, np.minimum(self._L - t, self._L))
         keep = d > 0
         return idx[keep], d[keep], int(np.count_nonzero(back))
 
-    def _element_forces(self, idx, d):
-        p = pressure_mpa(d, self._K, self.params.thickness_mm, self.params.law)
-        f = (p * self._areas[idx])[:, None] * self._normals[idx]  # (k, 3) N
-        m = np.cross(self._centers[idx], f)  # (k, 3) N mm about the insert origin
-        return p, f, m
+    def _pressures(self, d):
+        return pressure_mpa(d, self._K, self.params.thickness_mm, self.params.law)
 
     def loads(self, pose) -> np.ndarray:
         """Loads (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N mm] of the insert on the femur at ``pose``
         (6,) [xt, yt, zt mm, xr, yr, zr deg]; insert frame, torque about the insert origin.
         Raises :class:`kneesim.geometry.pose.PoseError` for a bad pose."""
         idx, d = self._penetrations(pose)[:2]
-        out = np.zeros(6)
-        if idx.size:
-            _, f, m = self._element_forces(idx, d)
-            out[:3] = f.sum(axis=0)
-            out[3:] = m.sum(axis=0)
-        return out
+        if idx.size == 0:
+            return np.zeros(6)
+        return self._pressures(d) @ self._unit_loads[idx]
 
     def max_penetration_ratio(self, pose) -> float:
         """Largest element penetration over layer thickness, d / h (-), at ``pose`` (6,) [mm, deg].
@@ -245,15 +249,14 @@ class EFContactModel:
         comp = np.zeros((2, 6))
         total = np.zeros(6)
         if idx.size:
-            p, f, m = self._element_forces(idx, d)
+            p = self._pressures(d)
             pressure[idx] = p
             penetration[idx] = d
-            fm = np.hstack([f, m])
+            unit = self._unit_loads[idx]
             med = self._medial[idx]
-            comp[MEDIAL] = fm[med].sum(axis=0)
-            comp[LATERAL] = fm[~med].sum(axis=0)
-            total[:3] = f.sum(axis=0)  # summed as in loads(), so the two agree bit for bit
-            total[3:] = m.sum(axis=0)
+            comp[MEDIAL] = p[med] @ unit[med]
+            comp[LATERAL] = p[~med] @ unit[~med]
+            total = p @ unit  # as in loads(), so the two agree bit for bit
         return ContactState(
             loads=total,
             pressure_mpa=pressure,
