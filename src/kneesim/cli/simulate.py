@@ -1,0 +1,122 @@
+"""``kneesim simulate``: one dynamic simulation of the Stanmore simulator into a folder.
+
+Writes DIR/trajectory.csv, summary.json, motion.mot, trajectory.png (kneesim.dynamics.output)
+and DIR/machine.csv (the machine coordinates of the same samples). A diverged run still writes
+its files, prints the message and exits 1; set-up errors exit 2.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from kneesim.cli.options import add_implant_arguments, contact_spec_from_args
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate",
+        help="dynamic simulation of the Stanmore knee simulator (EF or surrogate contact)",
+        description=(
+            "Forward dynamic simulation of the implant in a Stanmore knee simulator under a load "
+            "profile (default: the built-in ISO 14243-1-like approximation, not the standard's "
+            "table), from static equilibrium, with a stiff integrator. Writes DIR/trajectory.csv, "
+            "summary.json, motion.mot, trajectory.png and machine.csv."
+        ),
+    )
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--contact", choices=("ef", "surrogate"), default="ef", help="contact model (default ef)")
+    p.add_argument("--surrogate", type=Path, default=None, help="surrogate model file (with --contact surrogate)")
+    add_implant_arguments(p)
+    p.add_argument("--profile", type=Path, default=None,
+                   help="load-profile CSV (percent_cycle, flexion_deg, axial_force_N, ap_force_N, ie_torque_Nm)")
+    p.add_argument("--restraint", default="iso2009", choices=("iso2009", "iso2002", "none"),
+                   help="restraint springs (default iso2009: ISO 14243-1:2009 CR)")
+    p.add_argument("--cycles", type=int, default=1, help="gait cycles to simulate (default 1)")
+    p.add_argument("--solver", choices=("BDF", "Radau", "LSODA"), default="BDF", help="stiff integrator (default BDF)")
+    p.add_argument("--rtol", type=float, default=None, help="relative tolerance (default 1e-4)")
+    p.add_argument("--samples-per-cycle", type=int, default=201, help="output rows per cycle (>= 101, default 201)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _contact_model(args):
+    from kneesim.cli.main import CliError
+
+    if args.contact == "surrogate":
+        if args.surrogate is None:
+            raise CliError("--contact surrogate needs --surrogate MODEL")
+        if not args.surrogate.exists():
+            raise CliError(f"--surrogate: not found: {args.surrogate}")
+        try:
+            from kneesim.surrogate.model import load_surrogate
+        except ImportError as exc:
+            raise CliError(f"the surrogate contact model is not available in this installation ({exc})") from exc
+        try:
+            return load_surrogate(args.surrogate), {"contact": "surrogate", "surrogate": str(args.surrogate)}
+        except (OSError, ValueError) as exc:
+            raise CliError(f"--surrogate {args.surrogate}: {exc}") from exc
+    if args.surrogate is not None:
+        raise CliError("--surrogate is only used with --contact surrogate")
+    from kneesim.contact.spec import build_contact_model
+
+    spec = contact_spec_from_args(args)
+    try:
+        return build_contact_model(spec), {"contact": "ef", "contact_spec": spec.to_dict()}
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from exc
+
+
+def write_machine_csv(result, path) -> Path:
+    """Write the machine coordinates of ``result``'s samples (columns ``MACHINE_COLUMNS``)."""
+    from kneesim.dynamics.machine import MACHINE_COLUMNS, machine_coordinates
+
+    path = Path(path)
+    mc = machine_coordinates(result.pose) if len(result.time_s) else []
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(MACHINE_COLUMNS)
+        for t, row in zip(result.time_s, mc):
+            w.writerow([f"{t:.12g}"] + [f"{v:.12g}" for v in row])
+    return path
+
+
+def run(args) -> int:
+    from kneesim.cli.main import CliError
+    from kneesim.dynamics.output import write_simulation_outputs
+    from kneesim.dynamics.profile import ProfileError, builtin_profile, load_profile_csv
+    from kneesim.dynamics.restraints import restraint_by_name
+    from kneesim.dynamics.simulate import SimulationError, simulate
+
+    if args.cycles < 1:
+        raise CliError(f"--cycles must be >= 1, got {args.cycles}")
+    if args.samples_per_cycle < 101:
+        raise CliError(f"--samples-per-cycle must be >= 101, got {args.samples_per_cycle}")
+    if args.profile is not None:
+        if not args.profile.is_file():
+            raise CliError(f"--profile: file not found: {args.profile}")
+        try:
+            profile = load_profile_csv(args.profile)
+        except ProfileError as exc:
+            raise CliError(str(exc)) from exc
+    else:
+        profile = builtin_profile()
+    restraint = restraint_by_name(args.restraint)
+    model, contact_info = _contact_model(args)
+    kwargs = {} if args.rtol is None else {"rtol": args.rtol}
+    try:
+        result = simulate(model, profile=profile, restraint=restraint, cycles=args.cycles,
+                          solver=args.solver, samples_per_cycle=args.samples_per_cycle,
+                          progress=not args.quiet, **kwargs)
+    except SimulationError as exc:
+        raise CliError(str(exc)) from exc
+    extra = {"command": "simulate", **contact_info,
+             "profile_csv": str(args.profile) if args.profile else None}
+    paths = write_simulation_outputs(result, args.out, extra_summary=extra)
+    write_machine_csv(result, Path(args.out) / "machine.csv")
+    print(f"{result.status}: {len(result.time_s)} samples, {result.cpu_s:.2f} s CPU, "
+          f"{result.rhs_evaluations} contact evaluations ({result.solver}); wrote {paths['trajectory'].parent}")
+    if result.status != "ok":
+        print(f"kneesim: {result.message}")
+        return 1
+    return 0

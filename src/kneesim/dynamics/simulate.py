@@ -1,0 +1,449 @@
+"""Forward dynamic simulation of the Stanmore knee simulator with any contact model.
+
+One job: integrate the five free machine coordinates (tibial AP, ML, IE; femoral SI, VV) under a
+load profile, with flexion prescribed, from static equilibrium at t = 0, with a stiff scipy
+integrator, and return a :class:`kneesim.dynamics.result.SimulationResult` sampled on an even
+time grid. Model, parameters and the solver choice: docs/dynamics.md.
+
+The integrator's ``OdeSolver`` classes are stepped by hand (rather than through ``solve_ivp``)
+so that every accepted step can be checked for divergence and shown on the progress bar, and
+a diverged run still returns the samples computed so far.
+
+Jacobian: the contact model is the only expensive part of the right-hand side (~1 ms for EF),
+and the contact loads depend on the coordinates only (never on the speeds). The default
+``jacobian="contact"`` therefore differences the contact loads in the 5 coordinates (5 contact
+evaluations) and differences the cheap remainder of the equations (mass matrix, restraints,
+damping) with the contact loads linearised, instead of the 10 full evaluations of a plain
+finite-difference Jacobian (``jacobian="fd"``, scipy's own).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import integrate, optimize
+
+from kneesim.dynamics import equations
+from kneesim.dynamics.machine import MachineParameters, relative_pose
+from kneesim.dynamics.result import SimulationResult
+
+SOLVERS = {"BDF": integrate.BDF, "Radau": integrate.Radau, "LSODA": integrate.LSODA}
+JACOBIANS = ("contact", "fd")
+# Scale of the state for tolerances and finite differences: [a, m mm, psi rad, s mm, phi rad].
+_Q_SCALE = np.array([1.0, 1.0, 0.02, 1.0, 0.02])
+_FD_STEP = 1e-6 * _Q_SCALE * 10  # 1e-5 mm, 2e-7 rad: far above round-off, far below contact size
+_RESIDUAL_SCALE = np.array([1.0, 1.0, 50.0, 1.0, 50.0])  # N, N, N mm -> N at 50 mm, ...
+
+
+class SimulationError(RuntimeError):
+    """A simulation that cannot start (no static equilibrium, bad settings)."""
+
+
+@dataclass(frozen=True)
+class DivergenceLimits:
+    """When a run counts as diverged (checked at each accepted step and output sample).
+
+    no_contact_s: s of zero contact force while the axial load is compressive.
+    max_translation_mm: |a|, |m|, |s| beyond this (mm) = runaway.
+    max_rotation_deg: |psi|, |phi| beyond this (deg) = runaway.
+    max_penetration_ratio: element penetration / layer thickness at which the femur has gone
+        through the layer (models exposing ``evaluate(pose).max_penetration_ratio`` only).
+    """
+
+    no_contact_s: float = 0.02
+    max_translation_mm: float = 40.0
+    max_rotation_deg: float = 45.0
+    max_penetration_ratio: float = 1.0
+
+
+class _Diverged(Exception):
+    pass
+
+
+class _Counter:
+    """Counts contact-model evaluations by purpose (integration, Jacobian, set-up, output)."""
+
+    def __init__(self, model):
+        self.model = model
+        self.counts = {"rhs": 0, "jacobian": 0, "equilibrium": 0, "output": 0}
+
+    def loads(self, pose, purpose: str) -> np.ndarray:
+        self.counts[purpose] += 1
+        out = np.asarray(self.model.loads(pose), dtype=float)
+        if out.shape != (6,) or not np.all(np.isfinite(out)):
+            raise _Diverged(f"contact model returned loads {out!r} at pose {np.round(pose, 5)}")
+        return out
+
+
+class _System:
+    """The right-hand side ``dy/dt`` of ``y = [q (5), u (5)]`` (units of machine.py)."""
+
+    def __init__(self, counter, profile, machine, restraint):
+        self.counter = counter
+        self.profile = profile
+        self.params = machine.vector()
+        self.restraint = restraint
+        self._cache_key = None
+        self._cache_loads = None
+        self._inputs_t = None
+        self._inputs = None
+
+    def inputs(self, t):
+        """Profile at ``t``: flexion (rad, rad/s, rad/s^2) and (axial N, AP N, IE N mm).
+
+        Cached for the last ``t``: the integrator's Newton iterations and the Jacobian call the
+        right-hand side many times at one time, and the profile's splines cost more than the
+        equations of motion."""
+        if t != self._inputs_t:
+            deg, rate, acc = self.profile.flexion(t)
+            _, f_ax, f_ap, t_ie = self.profile.at(t)
+            self._inputs = (
+                (math.radians(deg), math.radians(rate), math.radians(acc)),
+                (float(f_ax), float(f_ap), 1e3 * float(t_ie)),
+            )
+            self._inputs_t = t
+        return self._inputs
+
+    def flexion(self, t):
+        return self.inputs(t)[0]
+
+    def applied(self, t, q):
+        """Generalized applied inputs [axial N, AP N, IE N mm] incl. restraint springs."""
+        f_ax, f_ap, t_ie = self.inputs(t)[1]
+        return (
+            f_ax,
+            f_ap + float(self.restraint.ap_force_N(q[0])),
+            t_ie + float(self.restraint.ie_torque_Nmm(math.degrees(q[2]))),
+        )
+
+    def contact(self, t, q, theta, purpose="rhs"):
+        key = (t, *q)
+        if key == self._cache_key:
+            return self._cache_loads
+        loads = self.counter.loads(relative_pose(q, theta), purpose)
+        self._cache_key, self._cache_loads = key, loads
+        return loads
+
+    def accel(self, t, q, u, fl, loads):
+        return equations.accelerations(q, u, fl, loads, self.applied(t, q), self.params)
+
+    def rhs(self, t, y):
+        q, u = y[:5], y[5:]
+        fl = self.flexion(t)
+        loads = self.contact(t, q, fl[0])
+        return np.concatenate([u, self.accel(t, q, u, fl, loads)])
+
+    def jacobian(self, t, y):
+        """(10, 10) Jacobian: contact loads differenced in q (5 evaluations), the cheap rest
+        differenced with the loads linearised."""
+        q, u = y[:5], y[5:]
+        fl = self.flexion(t)
+        L0 = self.contact(t, q, fl[0])
+        dL = np.empty((6, 5))
+        for j in range(5):
+            qj = q.copy()
+            qj[j] += _FD_STEP[j]
+            dL[:, j] = (self.counter.loads(relative_pose(qj, fl[0]), "jacobian") - L0) / _FD_STEP[j]
+        a0 = self.accel(t, q, u, fl, L0)
+        J = np.zeros((10, 10))
+        J[:5, 5:] = np.eye(5)
+        for j in range(5):
+            qj = q.copy()
+            qj[j] += _FD_STEP[j]
+            J[5:, j] = (self.accel(t, qj, u, fl, L0 + dL[:, j] * _FD_STEP[j]) - a0) / _FD_STEP[j]
+            uj = u.copy()
+            hu = 1e-6 * (1.0 + abs(u[j]))
+            uj[j] += hu
+            J[5:, 5 + j] = (self.accel(t, q, uj, fl, L0) - a0) / hu
+        return J
+
+    def static_residual(self, t, q, purpose="equilibrium"):
+        """Generalized force (5,) at rest (u = 0, qdd = 0), scaled to N."""
+        fl = self.flexion(t)
+        loads = self.counter.loads(relative_pose(q, fl[0]), purpose)
+        f = equations.forcing(q, np.zeros(5), fl, loads, self.applied(t, q), self.params)
+        return f / _RESIDUAL_SCALE
+
+
+def static_equilibrium(system: _System, t0: float = 0.0, search_mm: float = 20.0,
+                       step_mm: float = 0.25) -> np.ndarray:
+    """Machine coordinates q (5,) [mm, mm, rad, mm, rad] at rest under the loads of ``t0``.
+
+    First the SI coordinate alone is bracketed (from the just-touching pose zero, scanning
+    ``step_mm`` steps up to ``search_mm`` either way) and solved, then all five by least squares.
+    Raises :class:`SimulationError` if the axial load is not compressive, no contact is found,
+    or the residual does not vanish.
+    """
+    _, f_ax, _, _ = system.profile.at(t0)
+    if not f_ax > 0:
+        raise SimulationError(
+            f"axial force at t={t0} s is {f_ax:.6g} N; a static start needs a compressive (> 0) load"
+        )
+
+    def r_si(s):
+        q = np.array([0.0, 0.0, 0.0, s, 0.0])
+        try:
+            return system.static_residual(t0, q)[3]
+        except _Diverged:
+            return math.inf  # non-finite contact: treat as too deep
+
+    s_hi, r_hi = 0.0, r_si(0.0)
+    s_lo, r_lo = s_hi, r_hi
+    n = int(search_mm / step_mm)
+    if r_hi > 0:  # too deep at pose zero: move up until the femur is under-loaded
+        for _ in range(n):
+            s_lo, r_lo = s_hi, r_hi
+            s_hi += step_mm
+            r_hi = r_si(s_hi)
+            if r_hi <= 0:
+                break
+    else:
+        for _ in range(n):
+            s_hi, r_hi = s_lo, r_lo
+            s_lo -= step_mm
+            r_lo = r_si(s_lo)
+            if r_lo > 0:
+                break
+    if not (r_lo > 0 >= r_hi):
+        raise SimulationError(
+            f"no static equilibrium: with the femoral SI position yt anywhere in "
+            f"[{-search_mm}, {search_mm}] mm the contact force never balances the axial load "
+            f"{f_ax:.6g} N at t={t0} s (the femur is out of contact with the insert, or the "
+            f"contact model gives no force there)"
+        )
+    if math.isinf(r_lo):
+        # bracket the finite region: bisect until the deep end is finite
+        for _ in range(60):
+            mid = 0.5 * (s_lo + s_hi)
+            rm = r_si(mid)
+            if rm > 0:
+                s_lo, r_lo = mid, rm
+                if math.isfinite(rm):
+                    break
+            else:
+                s_hi, r_hi = mid, rm
+    s0 = optimize.brentq(r_si, s_lo, s_hi, xtol=1e-9)
+    x0 = np.array([0.0, 0.0, 0.0, s0, 0.0])
+    try:
+        sol = optimize.least_squares(
+            lambda q: system.static_residual(t0, q), x0, x_scale=_Q_SCALE, method="lm",
+            xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400,
+        )
+    except _Diverged as exc:
+        raise SimulationError(f"static equilibrium search at t={t0} s failed: {exc}") from None
+    worst = float(np.max(np.abs(sol.fun)))
+    if not np.all(np.isfinite(sol.x)) or worst > 1e-6 * max(f_ax, 1.0):
+        raise SimulationError(
+            f"no static equilibrium at t={t0} s: the best machine state "
+            f"{np.round(sol.x, 6).tolist()} [a mm, m mm, psi rad, s mm, phi rad] leaves a "
+            f"residual of {worst:.3g} N (generalized forces {np.round(sol.fun, 4).tolist()}); "
+            f"check the restraint and the applied AP force / IE torque at t=0"
+        )
+    return sol.x
+
+
+def default_atol() -> np.ndarray:
+    """Absolute tolerances (10,): 1e-4 mm and 2e-6 rad on coordinates, 1e-2 mm/s and
+    2e-4 rad/s on speeds."""
+    return np.concatenate([1e-4 * _Q_SCALE, 1e-2 * _Q_SCALE])
+
+
+def _describe(obj):
+    if hasattr(obj, "describe"):
+        try:
+            return obj.describe()
+        except TypeError:
+            pass
+    return repr(obj)
+
+
+def _format_state(t, y, pose) -> str:
+    return (
+        f"t={t:.6g} s, pose [xt, yt, zt mm, xr, yr, zr deg] = {np.round(pose, 4).tolist()}, "
+        f"machine speeds [mm/s, mm/s, rad/s, mm/s, rad/s] = {np.round(y[5:], 4).tolist()}"
+    )
+
+
+def simulate(
+    contact_model,
+    profile=None,
+    machine: MachineParameters = MachineParameters(),
+    restraint=None,
+    cycles: int = 1,
+    solver: str = "BDF",
+    rtol: float = 1e-4,
+    atol=None,
+    samples_per_cycle: int = 201,
+    progress: bool = True,
+    jacobian: str = "contact",
+    max_step_s: float | None = None,
+    limits: DivergenceLimits = DivergenceLimits(),
+    initial_state=None,
+) -> SimulationResult:
+    """Simulate ``cycles`` cycles of ``profile`` on the simulator with ``contact_model``.
+
+    contact_model: any :class:`kneesim.contact.base.ContactModel`.
+    profile: a :class:`kneesim.dynamics.profile.LoadProfile` (or anything with ``at``,
+        ``flexion`` and ``period_s``); None = the built-in ISO 14243-1-like approximation.
+    machine: :class:`MachineParameters`. restraint: a
+        :class:`kneesim.dynamics.restraints.Restraint`; None = ISO 14243-1:2009 CR preset.
+    solver: ``"BDF"`` (default, fastest in benchmarks/bench_ef_simulation.py), ``"Radau"`` or
+        ``"LSODA"``. rtol (-), atol (scalar or (10,) in state units; None = :func:`default_atol`).
+    samples_per_cycle: output rows per cycle including both ends (>= 101); the grid is even.
+    jacobian: ``"contact"`` (5 contact evaluations per Jacobian) or ``"fd"`` (scipy's, 10).
+    max_step_s: largest integrator step (s); None = period / 50.
+    limits: :class:`DivergenceLimits`.
+    initial_state: None = static equilibrium at t = 0; else (10,) ``[a mm, m mm, psi rad,
+        s mm, phi rad]`` and their rates (for tests and restarts).
+
+    Returns a result with ``status "ok"``, or ``"diverged"`` with a message naming the time and
+    state and the samples computed up to then. Raises :class:`SimulationError` when the run
+    cannot start (bad settings, no static equilibrium).
+    """
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    if profile is None:
+        from kneesim.dynamics.profile import builtin_profile
+
+        profile = builtin_profile()
+    if restraint is None:
+        from kneesim.dynamics.restraints import ISO_14243_1_2009_CR
+
+        restraint = ISO_14243_1_2009_CR
+    if solver not in SOLVERS:
+        raise SimulationError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    if jacobian not in JACOBIANS:
+        raise SimulationError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {jacobian!r}")
+    if not (isinstance(cycles, int) and cycles >= 1):
+        raise SimulationError(f"cycles must be an integer >= 1, got {cycles!r}")
+    if not (isinstance(samples_per_cycle, int) and samples_per_cycle >= 101):
+        raise SimulationError(f"samples_per_cycle must be an integer >= 101, got {samples_per_cycle!r}")
+    if not (rtol > 0):
+        raise SimulationError(f"rtol must be > 0, got {rtol!r}")
+    atol = default_atol() if atol is None else np.broadcast_to(np.asarray(atol, float), (10,)).copy()
+    period = float(profile.period_s)
+    t_end = cycles * period
+    max_step = period / 50 if max_step_s is None else float(max_step_s)
+    t_out = np.linspace(0.0, t_end, cycles * (samples_per_cycle - 1) + 1)
+
+    counter = _Counter(contact_model)
+    system = _System(counter, profile, machine, restraint)
+    if initial_state is None:
+        q0 = static_equilibrium(system)
+        y0 = np.concatenate([q0, np.zeros(5)])
+    else:
+        y0 = np.asarray(initial_state, dtype=float)
+        if y0.shape != (10,) or not np.all(np.isfinite(y0)):
+            raise SimulationError(f"initial_state must be 10 finite numbers, got {initial_state!r}")
+    equilibrium_q = y0[:5].copy()
+
+    settings = {
+        "solver": solver, "rtol": rtol, "atol": atol.tolist(), "jacobian": jacobian,
+        "max_step_s": max_step, "cycles": cycles, "samples_per_cycle": samples_per_cycle,
+        "period_s": period, "machine": machine.as_dict(), "restraint": _describe(restraint),
+        "profile": _describe(profile), "contact_model": type(contact_model).__name__,
+        "limits": {k: getattr(limits, k) for k in limits.__dataclass_fields__},
+        "initial_machine_state": y0.tolist(),
+        "initial_machine_state_units": "[a mm, m mm, psi rad, s mm, phi rad] and rates per s",
+        "start": "static equilibrium at t=0" if initial_state is None else "given initial_state",
+        "gravity_note": "gravity_mm_s2 = 0 means the femoral assembly's weight is servo-compensated",
+    }
+    jac = system.jacobian if jacobian == "contact" else None
+    ode = SOLVERS[solver](system.rhs, 0.0, y0, t_end, rtol=rtol, atol=atol, jac=jac,
+                          max_step=max_step)
+
+    poses, loads_out, applied_out, times = [], [], [], []
+    status, message = "ok", ""
+    no_contact_since = None
+    k_next = 0
+
+    def record(t, y):
+        nonlocal no_contact_since
+        fl = system.flexion(t)
+        pose = relative_pose(y[:5], fl[0])
+        if hasattr(contact_model, "evaluate") and hasattr(contact_model, "params"):
+            state = contact_model.evaluate(pose)
+            counter.counts["output"] += 1
+            L = np.asarray(state.loads, dtype=float)
+            ratio = float(getattr(state, "max_penetration_ratio", 0.0))
+            if ratio >= limits.max_penetration_ratio:
+                raise _Diverged(
+                    f"the femur penetrated {ratio:.3g} x the layer thickness (limit "
+                    f"{limits.max_penetration_ratio}) at {_format_state(t, y, pose)}"
+                )
+        else:
+            L = counter.loads(pose, "output")
+        _, f_ax, f_ap, t_ie = profile.at(t)
+        if not np.any(L) and f_ax > 0:
+            no_contact_since = t if no_contact_since is None else no_contact_since
+            if t - no_contact_since > limits.no_contact_s:
+                raise _Diverged(
+                    f"the femur left the insert: no contact for {t - no_contact_since:.3g} s "
+                    f"under a compressive axial load of {f_ax:.6g} N at {_format_state(t, y, pose)}"
+                )
+        else:
+            no_contact_since = None
+        times.append(t)
+        poses.append(pose)
+        loads_out.append(L)
+        applied_out.append((f_ax, f_ap, t_ie))
+
+    from tqdm import tqdm
+
+    n_steps = 0
+    with tqdm(total=t_end, unit="s", desc="simulate", disable=not progress,
+              bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s simulated [{elapsed}<{remaining}]") as bar:
+        try:
+            record(0.0, y0)
+            k_next = 1
+            while k_next < t_out.size:
+                t_prev = ode.t
+                msg = ode.step()
+                n_steps += 1
+                if ode.status == "failed":
+                    pose = relative_pose(ode.y[:5], system.flexion(ode.t)[0])
+                    raise _Diverged(f"the integrator failed ({msg}) at {_format_state(ode.t, ode.y, pose)}")
+                y = ode.y
+                lim_t = limits.max_translation_mm
+                lim_r = math.radians(limits.max_rotation_deg)
+                if not np.all(np.isfinite(y)) or np.any(np.abs(y[[0, 1, 3]]) > lim_t) or np.any(
+                    np.abs(y[[2, 4]]) > lim_r
+                ):
+                    pose = relative_pose(y[:5], system.flexion(ode.t)[0])
+                    raise _Diverged(
+                        f"the machine ran away (beyond {lim_t} mm / {limits.max_rotation_deg} deg) "
+                        f"at {_format_state(ode.t, y, pose)}"
+                    )
+                if k_next < t_out.size and t_out[k_next] <= ode.t:
+                    dense = ode.dense_output()
+                    while k_next < t_out.size and t_out[k_next] <= ode.t:
+                        record(t_out[k_next], dense(t_out[k_next]))
+                        k_next += 1
+                bar.update(ode.t - t_prev)
+                if ode.status == "finished" and k_next < t_out.size:
+                    record(t_out[k_next], ode.y)
+                    k_next += 1
+        except _Diverged as exc:
+            status, message = "diverged", f"simulation diverged: {exc}"
+    cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
+    settings.update({
+        "n_steps": n_steps, "n_rhs_calls": int(ode.nfev), "n_jacobians": int(ode.njev),
+        "n_lu": int(getattr(ode, "nlu", 0)),
+        "contact_evaluations": dict(counter.counts),
+        "equilibrium_machine_q": equilibrium_q.tolist(),
+    })
+    return SimulationResult(
+        time_s=np.asarray(times, dtype=float),
+        pose=np.asarray(poses, dtype=float).reshape(-1, 6),
+        loads=np.asarray(loads_out, dtype=float).reshape(-1, 6),
+        applied=np.asarray(applied_out, dtype=float).reshape(-1, 3),
+        status=status,
+        message=message,
+        cpu_s=cpu_s,
+        wall_s=wall_s,
+        rhs_evaluations=counter.counts["rhs"] + counter.counts["jacobian"],
+        solver=solver,
+        settings=settings,
+    )
