@@ -1,0 +1,321 @@
+"""Build a Kriging surrogate contact model from an EF baseline simulation, as the study did.
+
+Steps (every count is a :class:`BuildSettings` field; the study's values are the defaults):
+
+1. Design space: baseline ranges of ``Fy, Tx, xt, zt, yr, zr`` and of every output, from the EF
+   dynamic simulation (:class:`DesignSpace`; sampling box = the baseline ranges, ``sample_pad``
+   widens it).
+2. ``n_candidates`` (5000) Hammersley points in that box, columns in the order
+   :data:`SAMPLE_NAMES`. The nested-prefix variant (``hammersley_nested``) is used so that the
+   first ``n_initial`` points are themselves spread over the whole box (the classic set's
+   first column, k/n, would confine them to the bottom tenth of the Fy range).
+3.-4. Static analyses of the first ``n_initial`` (500) points; initial Kriging models of the six
+   outputs ``Fx, Fz, Ty, Tz, yt, xr`` as functions of the sample inputs, with the study's trend
+   and correlation (``initial_trend`` cubic, ``initial_correlation`` Gaussian; the trend order
+   is lowered if there are too few points for it). The initial forward models ``Fy, Tx(pose)``
+   are not fitted by default (``fit_initial_forward``): screening does not use them - at a
+   candidate they would only reproduce the candidate's own sampled Fy and Tx.
+5. Screening: every candidate whose predicted output lies more than ``margin`` (15 %) of its
+   baseline range outside that range is discarded (the study kept 675 of 5000). The initial
+   points are candidates too; as Kriging interpolates, their prediction is their own result.
+6. Static analyses of the kept points not already analysed (kept initial points are reused,
+   not rerun), started from the initial models' predicted ``(yt, xr)``; each result is checked
+   against the same reasonable design space (the study accepted 622 of 675). Final models on
+   the accepted points: ``Fy, Tx`` of the pose and ``Fx, Fz, Ty, Tz, yt, xr`` of the sample
+   inputs, each with the (trend, correlation) of lowest leave-one-out RMSE over ``trends`` x
+   ``correlations`` (``select_by_cv``). Initial points rejected by the screening are not used,
+   as in the study.
+
+Every static analysis is appended to ``OUT/static_store.jsonl`` as it finishes, so a killed
+build resumes where it stopped; the Kriging fits are deterministic (seeded), so a resumed
+build gives the same model as an uninterrupted one. Static analyses and Kriging fits run on the
+given executor (local processes or Dask).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import time
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kneesim.surrogate.design_space import DesignSpace
+from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES, StaticSettings, run_static_batch
+from kneesim.surrogate.store import STORE_NAME, StaticStore
+
+REPORT_NAME = "build_report.json"
+ALL_CORRELATIONS = ("gaussian", "exponential", "matern52")
+
+
+@dataclass(frozen=True)
+class BuildSettings:
+    """Everything that determines a surrogate build (see the module docstring for each step).
+
+    n_candidates: Hammersley points (5000). n_initial: points of the initial stage (500).
+    margin: screening margin, fraction of each baseline range (0.15). sample_pad: sampling box
+    padding, fraction of each input range per side (0: the study). hammersley_nested: use the
+    nested-prefix Hammersley variant. seed: Kriging multi-start seed. trends, correlations: the
+    CV candidates of the final models. initial_trend, initial_correlation: the initial models'
+    choice (the study's cubic + Gaussian). fit_initial_forward: also fit initial Fy, Tx models.
+    n_starts, nugget: Kriging options. static: :class:`StaticSettings` of the solver.
+    chunk_size: static analyses per executor task. workers: local processes when no executor is
+    given (None = all cores); does not change the result.
+    """
+
+    n_candidates: int = 5000
+    n_initial: int = 500
+    margin: float = 0.15
+    sample_pad: float = 0.0
+    hammersley_nested: bool = True
+    seed: int = 0
+    trends: tuple = (0, 1, 2, 3)
+    correlations: tuple = ALL_CORRELATIONS
+    initial_trend: int = 3
+    initial_correlation: str = "gaussian"
+    fit_initial_forward: bool = False
+    n_starts: int = 4
+    nugget: float = 1e-10
+    static: StaticSettings = field(default_factory=StaticSettings)
+    chunk_size: int = 4
+    workers: int | None = None
+
+    def __post_init__(self):
+        if isinstance(self.static, dict):
+            object.__setattr__(self, "static", StaticSettings(**self.static))
+        object.__setattr__(self, "trends", tuple(int(t) for t in self.trends))
+        object.__setattr__(self, "correlations", tuple(str(c) for c in self.correlations))
+        if not (1 <= self.n_initial <= self.n_candidates):
+            raise ValueError(f"BuildSettings: need 1 <= n_initial ({self.n_initial}) <= n_candidates ({self.n_candidates})")
+        if not (np.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError(f"BuildSettings.margin must be >= 0, got {self.margin!r}")
+        bad = [t for t in self.trends if t not in (0, 1, 2, 3)]
+        if bad or not self.trends:
+            raise ValueError(f"BuildSettings.trends must be a non-empty subset of 0..3, got {self.trends}")
+        bad = [c for c in self.correlations + (self.initial_correlation,) if c not in ALL_CORRELATIONS]
+        if bad or not self.correlations:
+            raise ValueError(f"BuildSettings: unknown correlation(s) {bad}; choose from {ALL_CORRELATIONS}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["trends"], d["correlations"] = list(self.trends), list(self.correlations)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BuildSettings":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"BuildSettings: unknown field(s) {unknown}")
+        return cls(**d)
+
+
+def describe_source(source) -> dict:
+    """JSON-able description of a contact source (recorded in the model, used in the store's
+    fingerprint): a ContactSpec's dict, a dataclass model's fields, else its type name."""
+    from kneesim.contact.spec import ContactSpec
+
+    if isinstance(source, ContactSpec):
+        return {"kind": "ef", "spec": source.to_dict()}
+    if is_dataclass(source) and not isinstance(source, type):
+        return {"kind": type(source).__module__ + "." + type(source).__qualname__, "params": asdict(source)}
+    return {"kind": getattr(source, "__qualname__", type(source).__qualname__)}
+
+
+def candidates(space: DesignSpace, settings: BuildSettings) -> np.ndarray:
+    """The (n_candidates, 6) Hammersley design [Fy N, Tx N·mm, xt mm, zt mm, yr deg, zr deg]."""
+    from kneesim.surrogate.hammersley import hammersley, scale_to_box
+
+    lo, hi = space.sample_box
+    u = hammersley(settings.n_candidates, len(SAMPLE_NAMES), nested=settings.hammersley_nested)
+    return scale_to_box(u, lo, hi)
+
+
+def _fit_pair(X, y, trend: int, correlation: str, kw: dict):
+    """Worker task: fit one (trend, correlation) pair; (Kriging dict or None, CV row)."""
+    from kneesim.surrogate.kriging import n_trend_terms, select_by_cv
+
+    row = {"trend": int(trend), "correlation": correlation}
+    if X.shape[0] <= n_trend_terms(X.shape[1], trend):
+        row["skipped"] = f"n = {X.shape[0]} <= {n_trend_terms(X.shape[1], trend)} trend terms"
+        return None, row
+    model, table = select_by_cv(X, y, trends=(trend,), correlations=(correlation,), **kw)
+    return model.to_dict(), table[0]
+
+
+def _fit_outputs(jobs: dict, pairs, executor, kw: dict, progress: bool, desc: str):
+    """Fit each output of ``jobs`` {name: (X, y)} over ``pairs``; pick the lowest LOO RMSE
+    (ties: first pair). Returns ({name: Kriging}, {name: table}, {name: chosen row})."""
+    from tqdm.auto import tqdm
+
+    from kneesim.surrogate.kriging import Kriging
+
+    futs = {(name, t, c): executor.submit(_fit_pair, X, y, t, c, kw)
+            for name, (X, y) in jobs.items() for t, c in pairs}
+    done = {}
+    with tqdm(total=len(futs), desc=desc, disable=not progress, unit="fit") as bar:
+        for key, fut in futs.items():  # collected in submission order: deterministic
+            done[key] = fut.result()
+            bar.update(1)
+    models, tables, chosen = {}, {}, {}
+    for name in jobs:
+        rows, best = [], None
+        for t, c in pairs:
+            d, row = done[(name, t, c)]
+            rows.append(row)
+            if d is not None and (best is None or row["loo_rmse"] < best[1]["loo_rmse"]):
+                best = (d, row)
+        if best is None:
+            raise ValueError(f"no Kriging model of {name} could be fitted: {rows}")
+        models[name] = Kriging.from_dict(best[0])
+        tables[name] = rows
+        chosen[name] = {k: best[1][k] for k in ("trend", "correlation", "loo_rmse")}
+    return models, tables, chosen
+
+
+def _training(results: dict, idx) -> dict:
+    idx = np.asarray(sorted(int(i) for i in idx), dtype=np.int64)
+    rs = [results[int(i)] for i in idx]
+    poses = np.array([r.pose for r in rs]).reshape(-1, 6)
+    loads = np.array([r.loads for r in rs]).reshape(-1, 6)
+    # Inverse-model inputs: the achieved Fy, Tx (within the solver tolerance of the targets).
+    inputs = np.array([r.inputs for r in rs]).reshape(-1, 6).copy()
+    inputs[:, 0], inputs[:, 1] = loads[:, 1], loads[:, 3]
+    outputs = np.array([r.outputs for r in rs]).reshape(-1, 6)
+    return {"indices": idx, "inputs": inputs, "poses": poses, "loads": loads, "outputs": outputs}
+
+
+def _versions() -> dict:
+    import numpy
+    import scipy
+
+    from kneesim import __version__
+
+    out = {"kneesim": __version__, "python": platform.python_version(), "numpy": numpy.__version__,
+           "scipy": scipy.__version__}
+    try:
+        import numba
+
+        out["numba"] = numba.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    return out
+
+
+def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildSettings(), executor=None,
+                    progress: bool = True):
+    """Build (or resume building) the surrogate of ``contact`` over the baseline's design space.
+
+    baseline: :class:`kneesim.dynamics.result.SimulationResult` of an EF dynamic simulation.
+    contact: a :class:`kneesim.contact.spec.ContactSpec` (EF model rebuilt in each worker), a
+    picklable contact model, or a picklable zero-argument factory.
+    out_dir: the model directory; gets model.json, arrays.npz, build_report.json and the
+    static-analysis store. executor: a concurrent.futures Executor (None: ``make_executor
+    (settings.workers)``). Returns (SurrogateContactModel, report dict).
+    """
+    from kneesim.surrogate.executors import make_executor
+
+    if executor is None:
+        with make_executor(settings.workers) as ex:
+            return build_surrogate(baseline, contact, out_dir, settings, ex, progress)
+
+    from kneesim.surrogate.kriging import n_trend_terms
+    from kneesim.surrogate.model import SurrogateContactModel, save_surrogate
+
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    space = DesignSpace.from_result(baseline, pad=settings.sample_pad)
+    cand = candidates(space, settings)
+    source_desc = describe_source(contact)
+    result_settings = {k: v for k, v in settings.to_dict().items() if k not in ("workers", "chunk_size")}
+    fingerprint = hashlib.sha256(json.dumps(
+        {"contact": source_desc, "design_space": space.to_dict(), "settings": result_settings,
+         "candidates": hashlib.sha256(cand.tobytes()).hexdigest()}, sort_keys=True).encode()).hexdigest()
+    kw = {"n_starts": settings.n_starts, "seed": settings.seed, "nugget": settings.nugget}
+    guess0 = np.array([np.mean(space.ranges["yt"]), np.mean(space.ranges["xr"])])
+    static_s = 0.0
+    with StaticStore(out_dir / STORE_NAME, fingerprint) as store:
+        n_resumed = len(store.done)
+        # Stage 1: the first n_initial points.
+        init_idx = np.arange(settings.n_initial)
+        t = time.perf_counter()
+        results = run_static_batch(contact, cand[init_idx], init_idx, store, executor,
+                                   guesses=np.tile(guess0, (len(init_idx), 1)), stage="initial",
+                                   settings=settings.static, chunk_size=settings.chunk_size,
+                                   progress=progress, desc="static analyses (initial)")
+        static_s += time.perf_counter() - t
+        ok_init = [i for i in init_idx if results[int(i)].ok]
+        if len(ok_init) < 2:
+            raise RuntimeError(f"only {len(ok_init)} of {settings.n_initial} initial static analyses succeeded; "
+                               f"reasons: {_reasons(results)}")
+        tr = _training(results, ok_init)
+        trend = settings.initial_trend
+        while trend > 0 and len(ok_init) <= n_trend_terms(6, trend):
+            trend -= 1
+        jobs = {name: (tr["inputs"], tr["outputs"][:, j]) for j, name in enumerate(OUTPUT_NAMES)}
+        if settings.fit_initial_forward:
+            jobs.update({"Fy": (tr["poses"], tr["loads"][:, 1]), "Tx": (tr["poses"], tr["loads"][:, 3])})
+        init_models, _, _ = _fit_outputs(jobs, [(trend, settings.initial_correlation)], executor, kw,
+                                         progress, "Kriging fits (initial)")
+        # Screening of all candidates with the initial inverse models.
+        pred = np.column_stack([init_models[n].predict(cand) for n in OUTPUT_NAMES])
+        kept = ~space.outside_margin(OUTPUT_NAMES, pred, settings.margin)
+        kept_idx = np.flatnonzero(kept)
+        # Stage 2: static analyses of the kept points (those already done are reused).
+        t = time.perf_counter()
+        results.update(run_static_batch(contact, cand[kept_idx], kept_idx, store, executor,
+                                        guesses=pred[kept_idx][:, 4:6], stage="final",
+                                        settings=settings.static, chunk_size=settings.chunk_size,
+                                        progress=progress, desc="static analyses (screened)"))
+        static_s += time.perf_counter() - t
+        all_done = {i: r for i, (_, r) in store.done.items()}
+    ok_kept = [i for i in kept_idx if results[int(i)].ok]
+    outs = np.array([results[int(i)].outputs for i in ok_kept]).reshape(-1, 6)
+    in_rds = ~space.outside_margin(OUTPUT_NAMES, outs, settings.margin)
+    accepted = [i for i, good in zip(ok_kept, in_rds) if good]
+    if len(accepted) < 2:
+        raise RuntimeError(f"only {len(accepted)} points accepted after screening; reasons: {_reasons(results)}")
+    tr = _training(results, accepted)
+    jobs = {"Fy": (tr["poses"], tr["loads"][:, 1]), "Tx": (tr["poses"], tr["loads"][:, 3])}
+    jobs.update({name: (tr["inputs"], tr["outputs"][:, j]) for j, name in enumerate(OUTPUT_NAMES)})
+    pairs = [(t, c) for c in settings.correlations for t in settings.trends]
+    models, cv_table, chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final, CV)")
+    meta = {
+        "build_settings": settings.to_dict(), "design_space": space.to_dict(),
+        "contact": source_desc["spec"] if source_desc["kind"] == "ef" else None, "contact_source": source_desc,
+        "cv_table": cv_table, "chosen": chosen,
+    }
+    training = {k: tr[k] for k in ("indices", "inputs", "poses", "loads")}
+    model = SurrogateContactModel({n: models[n] for n in ("Fy", "Tx")},
+                                  {n: models[n] for n in OUTPUT_NAMES}, meta, training)
+    save_surrogate(model, out_dir)
+    failed = [r for r in all_done.values() if not r.ok]
+    report = {
+        "n_candidates": settings.n_candidates, "n_initial": settings.n_initial,
+        "n_initial_ok": len(ok_init), "initial_trend": trend, "initial_correlation": settings.initial_correlation,
+        "n_screened_kept": int(len(kept_idx)),
+        "n_kept_from_initial": int(np.count_nonzero(kept_idx < settings.n_initial)),
+        "n_static_analyses": len(all_done), "n_resumed_from_store": n_resumed,
+        "n_rejected_rds": int(np.count_nonzero(~in_rds)),
+        "n_accepted": len(accepted), "n_failed": len(failed),
+        "failed_by_reason": _reasons(all_done),
+        "cv_table": cv_table, "chosen": chosen,
+        "build_s": time.perf_counter() - t0, "static_analyses_s": static_s,
+        "mean_evaluations_per_analysis": float(np.mean([r.n_evaluations for r in all_done.values()])),
+        "settings": settings.to_dict(), "design_space": space.to_dict(), "contact": source_desc,
+        "versions": _versions(),
+    }
+    (out_dir / REPORT_NAME).write_text(json.dumps(report, indent=1, allow_nan=True))
+    return model, report
+
+
+def _reasons(results: dict) -> dict:
+    out: dict[str, int] = {}
+    for r in results.values():
+        if not r.ok:
+            out[r.reason] = out.get(r.reason, 0) + 1
+    return out

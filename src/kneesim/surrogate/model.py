@@ -1,0 +1,250 @@
+"""The Kriging surrogate contact model, and its on-disk format (no pickle).
+
+``SurrogateContactModel.loads(pose)`` follows the study: first ``Fy`` and ``Tx`` from the six pose
+parameters ``(xt, yt, zt, xr, yr, zr)``, then ``Fx, Fz, Ty, Tz`` from the sample inputs
+``(Fy, Tx, xt, zt, yr, zr)`` - the same column order the inverse models were trained with
+(:data:`kneesim.surrogate.static.SAMPLE_NAMES`). Both groups are evaluated by one compiled
+``KrigingStack`` call each (a few µs per output).
+
+Queries outside the training box (the forward models' pose box, or the inverse models' input
+box) are counted, not warned about per call: ``out_of_box_count`` / ``query_count``, reset by
+``reset_counters()``; a simulation reports them at its end.
+
+On disk, a model is a directory ``MODEL/``:
+
+- ``model.json``: ``format`` ("kneesim.surrogate"), ``format_version``, ``kneesim_version``,
+  ``build_settings``, ``design_space``, ``contact`` (the ContactSpec it was built from, or
+  null), ``cv_table``, ``chosen``, ``models`` (per output: role, input names, the Kriging
+  scalars and the names of its arrays), ``training`` (array names), ``arrays_file`` and
+  ``arrays_sha256`` (SHA-256 of ``arrays.npz``).
+- ``arrays.npz``: every Kriging array (``<output>.<key>``) and the training data
+  (``train.indices``, ``train.inputs``, ``train.poses``, ``train.loads``), read with
+  ``np.load(allow_pickle=False)``. It is written by hand with fixed zip timestamps, because
+  ``np.savez`` stamps the current time into the archive: then the same build gives a
+  byte-identical file and checksum.
+
+A corrupt or truncated file, a checksum mismatch, a missing key or a newer ``format_version``
+raises :class:`SurrogateFileError` naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from kneesim.geometry.pose import validate_pose
+from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
+
+FORMAT = "kneesim.surrogate"
+FORMAT_VERSION = 1
+FORWARD_OUTPUTS = ("Fy", "Tx")  # functions of the pose (xt, yt, zt, xr, yr, zr)
+LOAD_OUTPUTS = ("Fx", "Fz", "Ty", "Tz")  # functions of SAMPLE_NAMES, used by loads()
+INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
+POSE_INPUTS = ("xt", "yt", "zt", "xr", "yr", "zr")
+MODEL_JSON, ARRAYS_NPZ = "model.json", "arrays.npz"
+_TRAIN_KEYS = ("indices", "inputs", "poses", "loads")
+
+
+class SurrogateFileError(ValueError):
+    """A surrogate model directory that cannot be read: the message names the file."""
+
+
+def _kriging_module():
+    from kneesim.surrogate import kriging
+
+    return kriging
+
+
+class SurrogateContactModel:
+    """Kriging surrogate of a contact model (implements ``ContactModel``).
+
+    forward: {"Fy", "Tx"} -> fitted Kriging of the pose (6,) [xt, yt, zt mm, xr, yr, zr deg].
+    inverse: {"Fx", "Fz", "Ty", "Tz"} (required) and optionally {"yt", "xr"} -> fitted Kriging of
+    the sample inputs (6,) [Fy N, Tx N·mm, xt mm, zt mm, yr deg, zr deg].
+    meta: JSON-able build record (settings, design space, contact spec, CV table, chosen).
+    training: {"indices" (n,), "inputs" (n, 6), "poses" (n, 6), "loads" (n, 6)} arrays.
+
+    ``loads`` reuses internal buffers: one instance is not meant to be called from several
+    threads at once (processes are fine: it pickles).
+    """
+
+    def __init__(self, forward: dict, inverse: dict, meta: dict | None = None, training: dict | None = None):
+        missing = [n for n in FORWARD_OUTPUTS if n not in forward] + [n for n in LOAD_OUTPUTS if n not in inverse]
+        if missing:
+            raise ValueError(f"SurrogateContactModel: missing Kriging model(s) for {missing}")
+        kr = _kriging_module()
+        self.forward = {n: forward[n] for n in FORWARD_OUTPUTS}
+        self.inverse = {n: inverse[n] for n in INVERSE_OUTPUTS if n in inverse}
+        self.meta = dict(meta or {})
+        self.training = {k: np.asarray(v) for k, v in (training or {}).items()}
+        self._fwd = kr.KrigingStack([self.forward[n] for n in FORWARD_OUTPUTS])
+        self._inv = kr.KrigingStack([self.inverse[n] for n in LOAD_OUTPUTS])
+        # Training boxes (input units): the models' own scaling boxes.
+        self.forward_box = (np.max([m.lower_ for m in self.forward.values()], axis=0),
+                            np.min([m.upper_ for m in self.forward.values()], axis=0))
+        inv = [self.inverse[n] for n in LOAD_OUTPUTS]
+        self.inverse_box = (np.max([m.lower_ for m in inv], axis=0), np.min([m.upper_ for m in inv], axis=0))
+        self._fbuf, self._ibuf, self._z = np.empty(2), np.empty(4), np.empty(6)
+        self.query_count = 0
+        self.out_of_box_count = 0
+
+    def reset_counters(self) -> None:
+        """Set ``query_count`` and ``out_of_box_count`` to zero."""
+        self.query_count = 0
+        self.out_of_box_count = 0
+
+    def loads(self, pose) -> np.ndarray:
+        """Loads (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at ``pose`` (6,) [xt, yt, zt mm, xr, yr, zr deg]."""
+        q = np.asarray(pose, dtype=np.float64)
+        if q.shape != (6,) or not np.isfinite(q).all():
+            q = validate_pose(pose)  # raises PoseError with the documented message
+        Fy, Tx = self._fwd.predict_one(q, self._fbuf)
+        z = self._z
+        z[0], z[1], z[2], z[3], z[4], z[5] = Fy, Tx, q[0], q[2], q[4], q[5]
+        Fx, Fz, Ty, Tz = self._inv.predict_one(z, self._ibuf)
+        self.query_count += 1
+        flo, fhi = self.forward_box
+        ilo, ihi = self.inverse_box
+        if (q < flo).any() or (q > fhi).any() or (z < ilo).any() or (z > ihi).any():
+            self.out_of_box_count += 1
+        return np.array([Fx, Fy, Fz, Tx, Ty, Tz])
+
+    def predict_outputs(self, inputs) -> np.ndarray:
+        """Inverse-model predictions (m, k) for sample inputs (m, 6) [Fy, Tx, xt, zt, yr, zr];
+        columns are ``list(self.inverse)`` (Fx, Fz, Ty, Tz[, yt, xr])."""
+        X = np.atleast_2d(np.asarray(inputs, dtype=float))
+        return np.column_stack([m.predict(X) for m in self.inverse.values()])
+
+    def __reduce__(self):
+        return (_from_parts, (_parts(self.forward), _parts(self.inverse), self.meta, self.training))
+
+
+def _parts(models: dict) -> dict:
+    return {n: m.to_dict() for n, m in models.items()}
+
+
+def _from_parts(forward: dict, inverse: dict, meta: dict, training: dict) -> SurrogateContactModel:
+    K = _kriging_module().Kriging
+    return SurrogateContactModel({n: K.from_dict(d) for n, d in forward.items()},
+                                 {n: K.from_dict(d) for n, d in inverse.items()}, meta, training)
+
+
+# ------------------------------------------------------------------------ file format
+def _write_npz(path: Path, arrays: dict) -> None:
+    """A standard .npz (readable by np.load) with fixed timestamps and sorted members."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
+        for key in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def save_surrogate(model: SurrogateContactModel, path) -> Path:
+    """Write ``model`` to the directory ``path`` (created) as model.json + arrays.npz; returns it.
+
+    Each file is written to a temporary name and renamed, so a killed save leaves no half file.
+    """
+    from kneesim import __version__
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    arrays, models = {}, {}
+    for role, group, inputs in (("forward", model.forward, POSE_INPUTS), ("inverse", model.inverse, SAMPLE_NAMES)):
+        for name, m in group.items():
+            d = m.to_dict()
+            scal = {k: v for k, v in d.items() if not isinstance(v, np.ndarray)}
+            keys = sorted(k for k, v in d.items() if isinstance(v, np.ndarray))
+            for k in keys:
+                arrays[f"{name}.{k}"] = d[k]
+            models[name] = {"role": role, "inputs": list(inputs), "scalars": scal, "arrays": keys}
+    for k in _TRAIN_KEYS:
+        if k in model.training:
+            arrays[f"train.{k}"] = model.training[k]
+    tmp = path / (ARRAYS_NPZ + ".tmp")
+    _write_npz(tmp, arrays)
+    digest = _sha256(tmp)
+    os.replace(tmp, path / ARRAYS_NPZ)
+    meta = {k: v for k, v in model.meta.items() if k not in ("format", "format_version", "models")}
+    doc = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "kneesim_version": __version__,
+        **meta,
+        "models": models,
+        "training": sorted(k for k in _TRAIN_KEYS if k in model.training),
+        "arrays_file": ARRAYS_NPZ, "arrays_sha256": digest,
+    }
+    tmp = path / (MODEL_JSON + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1, sort_keys=True, allow_nan=True))
+    os.replace(tmp, path / MODEL_JSON)
+    return path
+
+
+def load_surrogate(path) -> SurrogateContactModel:
+    """Read a model directory written by :func:`save_surrogate` (no pickle involved).
+
+    Raises :class:`SurrogateFileError` naming the file for a missing/corrupt/truncated file, a
+    checksum mismatch, a missing key or a newer format_version.
+    """
+    path = Path(path)
+    jpath, apath = path / MODEL_JSON, path / ARRAYS_NPZ
+    if not jpath.is_file():
+        raise SurrogateFileError(f"{jpath}: not found (is {path} a surrogate model directory?)")
+    try:
+        doc = json.loads(jpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise SurrogateFileError(f"{jpath}: corrupt or truncated JSON ({exc})") from exc
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise SurrogateFileError(f"{jpath}: not a kneesim surrogate model (format {doc.get('format') if isinstance(doc, dict) else None!r})")
+    for key in ("format_version", "models", "arrays_sha256", "training"):
+        if key not in doc:
+            raise SurrogateFileError(f"{jpath}: missing key {key!r}")
+    try:
+        version = int(doc["format_version"])
+    except (TypeError, ValueError):
+        raise SurrogateFileError(f"{jpath}: format_version {doc['format_version']!r} is not an integer") from None
+    if version > FORMAT_VERSION:
+        raise SurrogateFileError(f"{jpath}: format_version {version} is newer than this kneesim reads ({FORMAT_VERSION}); upgrade kneesim")
+    if not apath.is_file():
+        raise SurrogateFileError(f"{apath}: not found")
+    if _sha256(apath) != doc["arrays_sha256"]:
+        raise SurrogateFileError(f"{apath}: checksum mismatch (SHA-256 differs from {jpath.name}); the file is corrupt, truncated or from another model")
+    try:
+        with np.load(apath, allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise SurrogateFileError(f"{apath}: cannot be read ({exc})") from exc
+    K = _kriging_module().Kriging
+    forward, inverse = {}, {}
+    for name, entry in doc["models"].items():
+        try:
+            d = dict(entry["scalars"])
+            for k in entry["arrays"]:
+                d[k] = arrays[f"{name}.{k}"]
+            role = entry["role"]
+        except KeyError as exc:
+            raise SurrogateFileError(f"{path}: model {name!r} lacks {exc} (model.json or arrays.npz is incomplete)") from None
+        try:
+            m = K.from_dict(d)
+        except ValueError as exc:
+            raise SurrogateFileError(f"{apath}: model {name!r}: {exc}") from exc
+        (forward if role == "forward" else inverse)[name] = m
+    try:
+        training = {k: arrays[f"train.{k}"] for k in doc["training"]}
+    except KeyError as exc:
+        raise SurrogateFileError(f"{apath}: missing training array {exc}") from None
+    meta = {k: v for k, v in doc.items() if k not in ("models", "training", "arrays_file", "arrays_sha256")}
+    try:
+        return SurrogateContactModel(forward, inverse, meta, training)
+    except ValueError as exc:
+        raise SurrogateFileError(f"{jpath}: {exc}") from exc
