@@ -32,3 +32,88 @@ class ElementGrid:
     @property
     def n_elements(self) -> int:
         return int(self.areas.shape[0])
+
+
+# --- builders -----------------------------------------------------------------------------
+# Element order (both builders): medial compartment first, then lateral; within a compartment
+# row-major over the (N, M) lattice: AP index i (x increasing) outer, ML index j (z increasing)
+# inner; elements whose vertical ray misses the surface are dropped, the rest keep this order.
+
+MIN_NORMAL_Y = 0.17  # |n_y| below this (surface steeper than ~80 deg): area footprint/|n_y| ill-posed
+
+
+def _lattice(x0: float, x1: float, z0: float, z1: float, shape: tuple[int, int]):
+    """Cell centres (N*M, 2) x, z and the cell footprint area (mm^2) of an N x M lattice."""
+    n, m = shape
+    dx, dz = (x1 - x0) / n, (z1 - z0) / m
+    x = x0 + dx * (np.arange(n) + 0.5)
+    z = z0 + dz * (np.arange(m) + 0.5)
+    X, Z = np.meshgrid(x, z, indexing="ij")
+    return np.stack([X.ravel(), Z.ravel()], axis=1), dx * dz
+
+
+def _check_shape(shape) -> tuple[int, int]:
+    try:
+        n, m = (int(v) for v in shape)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"grid shape must be two positive integers (N AP, M ML), got {shape!r}") from exc
+    if n < 1 or m < 1 or (n, m) != tuple(shape):
+        raise ValueError(f"grid shape must be two positive integers (N AP, M ML), got {shape!r}")
+    return n, m
+
+
+def build_grid(insert, shape=(63, 35), split_z_mm: float | None = None, margin_mm: float = 0.0) -> ElementGrid:
+    """An N x M element grid on EACH compartment of ``insert`` (a trimesh.Trimesh, insert frame,
+    mm, articular surface facing +y).
+
+    Each compartment's footprint is the x-z bounding rectangle of the insert on its side of
+    ``split_z_mm`` (None: the ML mid-plane, the midpoint of the insert's z bounds), inset by
+    ``margin_mm``; it is divided into N (AP, x) x M (ML, z) equal cells. Each cell centre is
+    projected vertically onto the articular surface (embree ray cast downward, first hit); the
+    normal is the barycentric interpolation of the mesh's vertex normals there (unit, pointing
+    up); the area is the cell footprint / n_y, i.e. the surface area of the cell. Elements whose
+    ray misses, or where the surface is steeper than ~80 deg (n_y < ``MIN_NORMAL_Y``), are
+    dropped. Order: see the comment above.
+    """
+    import trimesh  # local: keeps the dataclass importable without the mesh stack
+
+    n, m = _check_shape(shape)
+    (x0, y0, z0), (x1, y1, z1) = np.asarray(insert.bounds, dtype=float)
+    split = 0.5 * (z0 + z1) if split_z_mm is None else float(split_z_mm)
+    if not z0 < split < z1:
+        raise ValueError(f"split_z_mm={split} is outside the insert's z range [{z0:.3f}, {z1:.3f}] mm")
+    mg = float(margin_mm)
+    boxes = ((MEDIAL, z0 + mg, split - mg), (LATERAL, split + mg, z1 - mg))
+    parts = []
+    for code, za, zb in boxes:
+        if x1 - x0 <= 2 * mg or zb <= za:
+            raise ValueError(f"margin_mm={mg} leaves no footprint on the insert")
+        xz, cell_area = _lattice(x0 + mg, x1 - mg, za, zb, (n, m))
+        origins = np.stack([xz[:, 0], np.full(len(xz), y1 + 1.0), xz[:, 1]], axis=1)
+        dirs = np.tile([0.0, -1.0, 0.0], (len(xz), 1))
+        loc, ray, tri = insert.ray.intersects_location(origins, dirs, multiple_hits=False)
+        order = np.argsort(ray)  # keep lattice order
+        loc, ray, tri = loc[order], ray[order], tri[order]
+        bary = trimesh.triangles.points_to_barycentric(insert.triangles[tri], loc)
+        vn = insert.vertex_normals[insert.faces[tri]]  # (k, 3, 3)
+        nrm = np.einsum("kv,kvc->kc", bary, vn)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        keep = nrm[:, 1] >= MIN_NORMAL_Y
+        parts.append((loc[keep], nrm[keep], cell_area / nrm[keep, 1], np.full(int(keep.sum()), code)))
+    centers, normals, areas, comp = (np.concatenate(p) for p in zip(*parts))
+    return ElementGrid(centers=centers, normals=normals, areas=areas, compartment=comp.astype(int), shape=(n, m))
+
+
+def flat_grid(size_x_mm: float, size_z_mm: float, shape, y_mm: float = 0.0, center=(0.0, 0.0)) -> ElementGrid:
+    """A flat element layer at height ``y_mm``: a ``size_x_mm`` x ``size_z_mm`` rectangle centred
+    at ``center`` = (x, z) mm, normals +y, split at z = center[1] into a medial (z < split) and a
+    lateral half, each with ``shape`` = (N, M) cells; for analytic contact tests."""
+    n, m = _check_shape(shape)
+    cx, cz = (float(c) for c in center)
+    parts = []
+    for code, za, zb in ((MEDIAL, cz - 0.5 * size_z_mm, cz), (LATERAL, cz, cz + 0.5 * size_z_mm)):
+        xz, cell_area = _lattice(cx - 0.5 * size_x_mm, cx + 0.5 * size_x_mm, za, zb, (n, m))
+        c = np.stack([xz[:, 0], np.full(len(xz), float(y_mm)), xz[:, 1]], axis=1)
+        parts.append((c, np.tile([0.0, 1.0, 0.0], (len(c), 1)), np.full(len(c), cell_area), np.full(len(c), code)))
+    centers, normals, areas, comp = (np.concatenate(p) for p in zip(*parts))
+    return ElementGrid(centers=centers, normals=normals, areas=areas, compartment=comp.astype(int), shape=(n, m))

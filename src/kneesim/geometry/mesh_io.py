@@ -1,0 +1,227 @@
+"""Read, check, repair and write implant surface meshes (STL), always ending in mm.
+
+One job: turn a femoral-surface or insert-articular-surface STL into a trustworthy
+``trimesh.Trimesh`` in mm, or refuse it with a :class:`MeshError` naming the file and the
+problem; and write meshes and implants back to STL.
+
+Checks, in order: the file exists and parses as STL; it has faces; no vertex is NaN/inf
+(rejected: a hole in an articular surface would silently change the contact); degenerate
+(zero-area) faces are removed (rejected if more than ``MAX_DEGENERATE_FRACTION`` of them, or
+none left); the size is plausible for the declared units (a femoral component 0.07 "mm" across
+means metres were passed as mm); winding is consistent across shared edges; normals point the
+right way (below). Repairs are recorded in ``mesh.metadata["kneesim_repairs"]`` and issued as
+:class:`MeshRepairWarning`.
+
+Normals are taken from the vertex winding (right-hand rule); the facet normals stored in an STL
+are ignored, as they are redundant and often wrong. Required orientation, with the kneesim axes
+(y superior) at full extension:
+- closed (watertight) meshes: outward, i.e. positive volume;
+- an open femoral surface: outward, away from the femoral material, which is downward over its
+  lowest ``ARTICULAR_BAND_MM`` (the articular region facing the insert at full extension);
+- an open insert surface: upward (+y), toward the femur, over its non-vertical faces.
+A mesh whose normals all point the wrong way is inverted (with a note); one with mixed
+orientation is rejected.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from kneesim.geometry.implant import Implant
+from kneesim.geometry.seating import seat_implant
+
+UNITS = {"mm": 1.0, "m": 1000.0}  # scale to mm
+ROLES = ("femoral", "insert")
+PLAUSIBLE_EXTENT_MM = (10.0, 300.0)  # largest bounding-box side of a knee implant surface
+MAX_DEGENERATE_FRACTION = 0.10
+ARTICULAR_BAND_MM = 5.0
+ORIENTATION_AGREEMENT = 0.9  # area fraction that must agree (or all disagree) with the expected side
+
+
+class MeshError(ValueError):
+    """A mesh file that cannot be used: the message names the file and the problem."""
+
+
+class MeshRepairWarning(UserWarning):
+    """A mesh was repaired on loading (degenerate faces removed, normals inverted)."""
+
+
+def _read_stl(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        loaded = trimesh.load(str(path), file_type="stl", force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for bad bytes; all mean "not STL"
+        raise MeshError(f"{path}: not a readable STL file ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise MeshError(f"{path}: not a readable STL file (got {type(loaded).__name__})")
+    return np.asarray(loaded.vertices, dtype=float), np.asarray(loaded.faces, dtype=np.int64)
+
+
+def _orientation_sign(mesh: trimesh.Trimesh, role: str) -> tuple[float, str]:
+    """Area fraction (0..1) of the checked region whose normals point the required way."""
+    if mesh.is_watertight:
+        return (1.0 if mesh.volume > 0 else 0.0), "closed mesh, outward normals (positive volume)"
+    n, area = mesh.face_normals, mesh.area_faces
+    if role == "femoral":
+        cy = mesh.triangles_center[:, 1]
+        region = cy <= cy.min() + ARTICULAR_BAND_MM
+        good = n[:, 1] < 0.0
+        what = f"femoral normals pointing down (outward) over the lowest {ARTICULAR_BAND_MM:g} mm"
+    else:
+        region = np.abs(n[:, 1]) > 0.2  # skip near-vertical walls
+        good = n[:, 1] > 0.0
+        what = "insert normals pointing up (+y, toward the femur)"
+    w = area[region]
+    if w.sum() <= 0:
+        return 1.0, what
+    return float(w[good[region]].sum() / w.sum()), what
+
+
+def load_mesh(path, units: str, role: str) -> trimesh.Trimesh:
+    """Load an STL surface (``role`` 'femoral' or 'insert') given in ``units`` ('mm' or 'm';
+    required, never guessed) and return it checked and repaired, in mm.
+
+    Raises :class:`MeshError` naming the file for: missing/unreadable/non-STL file, no faces,
+    NaN/inf vertices, too many degenerate faces, implausible size for the units, inconsistent
+    winding or mixed normal orientation. Warns :class:`MeshRepairWarning` for repairs.
+    """
+    path = Path(path)
+    if units not in UNITS:
+        raise MeshError(f"{path}: units must be 'mm' or 'm', got {units!r}")
+    if role not in ROLES:
+        raise MeshError(f"{path}: role must be one of {ROLES}, got {role!r}")
+    if not path.is_file():
+        raise MeshError(f"{path}: {role} mesh file does not exist")
+    vertices, faces = _read_stl(path)
+    if len(faces) == 0 or len(vertices) == 0:
+        raise MeshError(f"{path}: the STL has no triangles")
+    bad = ~np.isfinite(vertices).all(axis=1)
+    if bad.any():
+        raise MeshError(
+            f"{path}: {int(bad.sum())} vertices are NaN or infinite (first at vertex {int(np.flatnonzero(bad)[0])})"
+        )
+    repairs: list[str] = []
+    mesh = trimesh.Trimesh(vertices * UNITS[units], faces, process=True)  # merges STL's duplicate vertices
+    extent = float(mesh.extents.max())
+    lo, hi = PLAUSIBLE_EXTENT_MM
+    if not lo <= extent <= hi:
+        hint = ""
+        if units == "mm" and lo <= extent * 1000.0 <= hi:
+            hint = " - it looks like metres: pass units='m'"
+        elif units == "m" and lo <= extent / 1000.0 <= hi:
+            hint = " - it looks like millimetres: pass units='mm'"
+        raise MeshError(
+            f"{path}: {role} mesh is {extent:.4g} mm across with units={units!r}, "
+            f"outside the plausible {lo:g}-{hi:g} mm{hint}"
+        )
+    # degenerate faces: zero area relative to the mesh size (1e-10 of the extent squared)
+    keep = mesh.area_faces > 1e-10 * extent * extent
+    keep &= mesh.nondegenerate_faces()
+    n_bad = int((~keep).sum())
+    if n_bad:
+        frac = n_bad / len(keep)
+        if frac > MAX_DEGENERATE_FRACTION or n_bad == len(keep):
+            raise MeshError(
+                f"{path}: {n_bad} of {len(keep)} faces ({100 * frac:.1f}%) are degenerate (zero area); "
+                "the mesh looks corrupt"
+            )
+        mesh.update_faces(keep)
+        mesh.remove_unreferenced_vertices()
+        repairs.append(f"removed {n_bad} degenerate faces")
+    if not mesh.is_winding_consistent:
+        raise MeshError(
+            f"{path}: face winding is inconsistent (neighbouring faces have opposite normals); "
+            "re-export the surface with consistent orientation"
+        )
+    agree, what = _orientation_sign(mesh, role)
+    if agree < 1.0 - ORIENTATION_AGREEMENT:
+        mesh.invert()
+        repairs.append(f"normals were inverted (expected {what}); flipped all faces")
+    elif agree < ORIENTATION_AGREEMENT:
+        raise MeshError(
+            f"{path}: mixed normal orientation: only {100 * agree:.0f}% of the area has {what}"
+        )
+    for note in repairs:
+        warnings.warn(f"{path}: {note}", MeshRepairWarning, stacklevel=2)
+    mesh.metadata.update(
+        {"kneesim_source": str(path), "kneesim_units": units, "kneesim_role": role, "kneesim_repairs": repairs}
+    )
+    return mesh
+
+
+def export_stl(mesh: trimesh.Trimesh, path) -> Path:
+    """Write ``mesh`` (mm, as it is) to a binary STL at ``path``; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh.export(str(path), file_type="stl")
+    return path
+
+
+def export_implant_stl(implant: Implant, directory) -> tuple[Path, Path]:
+    """Write ``<name>_femoral.stl`` and ``<name>_insert.stl`` (mm, in the implant's femoral and
+    insert frames, so loading them back with units='mm' gives the same pose zero)."""
+    directory = Path(directory)
+    return (
+        export_stl(implant.femoral, directory / f"{implant.name}_femoral.stl"),
+        export_stl(implant.insert, directory / f"{implant.name}_insert.stl"),
+    )
+
+
+def _mirror(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Left knee to right: z -> -z, winding reversed so normals keep their sense."""
+    out = trimesh.Trimesh(mesh.vertices * np.array([1.0, 1.0, -1.0]), mesh.faces[:, ::-1], process=False)
+    out.metadata.update(mesh.metadata)
+    return out
+
+
+def load_implant(
+    femoral_path,
+    insert_path,
+    units: str,
+    seat: bool = False,
+    name: str | None = None,
+    split_z_mm: float | None = None,
+    mirror: bool = False,
+) -> Implant:
+    """An :class:`Implant` from a femoral-surface STL and an insert-articular-surface STL.
+
+    units: 'mm' or 'm' for both files. mirror: a left implant, mirrored z -> -z (both meshes)
+    into kneesim's right knee. split_z_mm: medial/lateral split in the insert FILE frame (mm,
+    after mirroring); None = the insert's ML mid-plane. seat: find the seated reference
+    (:func:`kneesim.geometry.seating.seat_implant`) and subtract its offset from the insert mesh
+    only (the femoral mesh stays in its file frame), so pose zero is seated; otherwise pose zero
+    is the meshes as they are in their files.
+    """
+    femoral = load_mesh(femoral_path, units, "femoral")
+    insert = load_mesh(insert_path, units, "insert")
+    if mirror:
+        femoral, insert = _mirror(femoral), _mirror(insert)
+    offset = np.zeros(3)
+    provenance = {
+        "kind": "files",
+        "femoral": str(femoral_path),
+        "insert": str(insert_path),
+        "units": units,
+        "mirror": bool(mirror),
+        "seat": bool(seat),
+        "repairs": {"femoral": femoral.metadata["kneesim_repairs"], "insert": insert.metadata["kneesim_repairs"]},
+        "n_faces": {"femoral": int(len(femoral.faces)), "insert": int(len(insert.faces))},
+    }
+    if seat:
+        result = seat_implant(femoral, insert, split_z_mm=split_z_mm)
+        offset = np.asarray(result.offset_mm, dtype=float)
+        insert = insert.copy()
+        insert.apply_translation(-offset)
+        provenance["seating"] = result.report
+    split = None if split_z_mm is None else float(split_z_mm) - float(offset[2])
+    return Implant(
+        femoral=femoral,
+        insert=insert,
+        name=name or Path(femoral_path).stem,
+        seat_offset_mm=offset,
+        split_z_mm=split,
+        provenance=provenance,
+    )
