@@ -47,7 +47,7 @@ class MachineParameters:
     ap_damping_Ns_per_mm: float = 0.1
     ml_damping_Ns_per_mm: float = 0.1
     ie_damping_Nmms_per_rad: float = 200.0
-    si_damping_Ns_per_mm: float = 3.0
+    si_damping_Ns_per_mm: float = 2.0
     vv_damping_Nmms_per_rad: float = 5000.0
 
     def __post_init__(self):
