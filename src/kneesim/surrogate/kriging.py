@@ -1,0 +1,677 @@
+"""Universal Kriging: polynomial trend + stationary anisotropic correlation, fitted by maximum
+profile likelihood, with closed-form leave-one-out residuals and a compiled one-point predictor.
+
+Why by hand: the study needs a polynomial trend up to cubic order (84 terms in 6-D),
+anisotropic Gaussian/exponential/Matérn-5/2 correlation, generalised-least-squares trend and
+maximum-likelihood length scales, fitted for 8 outputs in well under two minutes, and then
+evaluated ~10^5 times per dynamic simulation at a few µs per output. SMT's KRG has at most a
+quadratic trend; scikit-learn's GaussianProcessRegressor has no polynomial trend at all;
+OpenTURNS has everything but fits slowly (~21 s per output measured here) and is ~20 µs per
+call. The maths is in docs/kriging.md; OpenTURNS is the reference in the tests.
+
+Conventions (all in the unit box, see docs/kriging.md):
+- Inputs are scaled to u = (x - lower) / (upper - lower), with the box from the training data
+  (or ``bounds=``). Length scales ``theta`` (d,) are in these scaled units (dimensionless; a
+  physical length scale is theta * (upper - lower) in the input's units).
+- Correlations, h = u - u':
+    gaussian     R = exp(-1/2 sum_j (h_j / theta_j)^2)            (OpenTURNS SquaredExponential)
+    exponential  R = exp(-sum_j |h_j| / theta_j)                   (OpenTURNS AbsoluteExponential)
+    matern52     r = sqrt(sum_j (h_j / theta_j)^2),
+                 R = (1 + sqrt5 r + 5 r^2 / 3) exp(-sqrt5 r)        (OpenTURNS MaternModel nu=2.5)
+- Trend: all monomials of total degree <= ``trend`` in c = 2 u - 1 (centred, in [-1, 1] for
+  conditioning). The span equals that of monomials in the raw inputs, so the predictor does not
+  depend on this choice.
+- Outputs are standardised (mean 0, std 1) during fitting only, for a well-scaled likelihood;
+  the stored trend coefficients ``beta`` and weights ``alpha`` are in the output's own units.
+- Nugget: ``nugget`` (default 1e-12, as OpenTURNS' default nugget factor) is added to the
+  diagonal of the correlation matrix (relative to the process variance) so that the Cholesky
+  factorisation succeeds; if it fails at the final length scales, the nugget is raised tenfold
+  up to 1e-6 and the value used is stored (``nugget_used``). The training residual is exactly
+  y_i - yhat(x_i) = nugget_used * alpha_i: measured 2e-8 relative to the output range for a
+  cubic+Gaussian fit at n = 600 in 6-D (1e-10 gave 2e-6 there, with no gain in robustness).
+"""
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+from numba import njit
+
+try:  # limits OpenBLAS threads during fitting (see Kriging's blas_threads)
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover - optional: fitting still works, only slower here
+    threadpool_limits = None
+
+__all__ = [
+    "CORRELATIONS",
+    "Kriging",
+    "KrigingStack",
+    "n_trend_terms",
+    "select_by_cv",
+    "trend_exponents",
+]
+
+CORRELATIONS = ("gaussian", "exponential", "matern52")
+_CODE = {"gaussian": 0, "exponential": 1, "matern52": 2}
+_SQRT5 = math.sqrt(5.0)
+_FORMAT = "kneesim.kriging"
+_FORMAT_VERSION = 1
+_MAX_NUGGET = 1e-6
+# Objective value returned where the correlation matrix is numerically not positive definite;
+# finite so that L-BFGS-B backtracks instead of aborting.
+_PENALTY = 1e20
+
+
+def trend_exponents(d: int, order: int) -> np.ndarray:
+    """Exponents (p, d), int64, of all monomials of total degree <= ``order`` in d variables,
+    by increasing degree (row 0 is the constant). p = C(d + order, order); 84 for d=6, order=3."""
+    if order not in (0, 1, 2, 3):
+        raise ValueError(f"trend order must be 0, 1, 2 or 3, got {order!r}")
+    rows = []
+    for degree in range(order + 1):
+        for combo in itertools.combinations_with_replacement(range(d), degree):
+            row = np.zeros(d, dtype=np.int64)
+            for j in combo:
+                row[j] += 1
+            rows.append(row)
+    return np.array(rows, dtype=np.int64).reshape(-1, d)
+
+
+def n_trend_terms(d: int, order: int) -> int:
+    """Number of trend terms C(d + order, order)."""
+    return math.comb(d + order, order)
+
+
+def _trend_matrix(c: np.ndarray, exponents: np.ndarray) -> np.ndarray:
+    """Trend basis (m, p) at centred coordinates c (m, d)."""
+    max_degree = int(exponents.max(initial=0))
+    powers = c[:, :, None] ** np.arange(max_degree + 1)  # (m, d, max_degree + 1)
+    basis = np.ones((c.shape[0], exponents.shape[0]))
+    for j in range(c.shape[1]):
+        basis *= powers[:, j, exponents[:, j]]
+    return basis
+
+
+def _correlation(code: int, u_a: np.ndarray, u_b: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Correlation matrix (m_a, m_b) between scaled points u_a (m_a, d) and u_b (m_b, d)."""
+    s = np.zeros((u_a.shape[0], u_b.shape[0]))
+    for j in range(u_a.shape[1]):
+        h = (u_a[:, j, None] - u_b[None, :, j]) / theta[j]
+        s += np.abs(h) if code == 1 else h * h
+    return _correlation_from_s(code, s)
+
+
+def _correlation_from_s(code: int, s: np.ndarray) -> np.ndarray:
+    """R from the scaled distance sum s (squared for gaussian/matern52, L1 for exponential)."""
+    if code == 0:
+        return np.exp(-0.5 * s)
+    if code == 1:
+        return np.exp(-s)
+    r = np.sqrt(s)
+    return (1.0 + _SQRT5 * r + (5.0 / 3.0) * s) * np.exp(-_SQRT5 * r)
+
+
+@dataclass(frozen=True)
+class _Factorisation:
+    """Everything at one set of length scales that fit, LOO and the gradient need."""
+
+    chol: np.ndarray  # (n, n) lower Cholesky factor of R + nugget I
+    q: np.ndarray  # (n, p) orthonormal factor of L^-1 F
+    g: np.ndarray  # (p, p) upper-triangular factor of L^-1 F
+    beta: np.ndarray  # (p,) GLS trend coefficients (standardised output)
+    alpha: np.ndarray  # (n,) R^-1 (y - F beta) (standardised output)
+    sigma2: float  # ML process variance (standardised output)
+    objective: float  # negative profile log-likelihood, constants dropped
+    corr: np.ndarray  # (n, n) R without nugget
+
+
+def _factorise(code, s, f, ys, nugget) -> _Factorisation | None:
+    """GLS fit at fixed correlation; None if R + nugget I is not numerically SPD."""
+    n = ys.shape[0]
+    corr = _correlation_from_s(code, s)
+    mat = corr.copy()
+    mat.flat[:: n + 1] += nugget
+    try:
+        chol = scipy.linalg.cholesky(mat, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return None
+    f_t = scipy.linalg.solve_triangular(chol, f, lower=True, check_finite=False)
+    y_t = scipy.linalg.solve_triangular(chol, ys, lower=True, check_finite=False)
+    q, g = np.linalg.qr(f_t)
+    diag = np.abs(np.diag(g))
+    if diag.min() <= 1e-12 * diag.max():
+        return None  # trend columns numerically dependent at these points
+    beta = scipy.linalg.solve_triangular(g, q.T @ y_t, check_finite=False)
+    r_t = y_t - f_t @ beta
+    sigma2 = max(float(r_t @ r_t) / n, np.finfo(float).tiny)
+    alpha = scipy.linalg.solve_triangular(chol, r_t, lower=True, trans=1, check_finite=False)
+    objective = 0.5 * n * math.log(sigma2) + float(np.sum(np.log(np.diag(chol))))
+    return _Factorisation(chol, q, g, beta, alpha, sigma2, objective, corr)
+
+
+def _cho_inverse(chol: np.ndarray) -> np.ndarray:
+    """(L L^T)^-1 (n, n) from the lower Cholesky factor, by LAPACK potri (n^3/3 flops)."""
+    inv, info = scipy.linalg.lapack.dpotri(chol, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dpotri failed with info={info}")
+    inv = np.tril(inv)
+    return inv + np.tril(inv, -1).T
+
+
+class _Objective:
+    """Negative profile log-likelihood and its analytic gradient in log(theta).
+
+    J = n/2 log(sigma2) + 1/2 log det R, and with alpha = R^-1 (y - F beta),
+    dJ/dlog(theta_k) = 1/2 sum_ij (R^-1 - alpha alpha^T / sigma2)_ij dR_ij/dlog(theta_k)
+    (the GLS beta is stationary, so it does not contribute: envelope theorem).
+    """
+
+    def __init__(self, code, dist_pow, f, ys, nugget):
+        self.code, self.dist_pow, self.f, self.ys, self.nugget = code, dist_pow, f, ys, nugget
+        self.d = dist_pow.shape[0]
+        self.flat = dist_pow.reshape(self.d, -1)
+        self.power = 1 if code == 1 else 2
+        self.best = (math.inf, None)
+        self.evaluations = 0
+
+    def value(self, log_theta) -> float:
+        """J alone (no gradient: skips the n^3 inverse)."""
+        return self._factor(np.exp(log_theta))[0]
+
+    def _factor(self, theta):
+        scale = theta ** (-self.power)  # (d,)
+        s = np.tensordot(scale, self.dist_pow, axes=1)
+        fac = _factorise(self.code, s, self.f, self.ys, self.nugget)
+        self.evaluations += 1
+        if fac is None:
+            return _PENALTY, None, s, scale
+        if fac.objective < self.best[0]:
+            self.best = (fac.objective, theta.copy())
+        return fac.objective, fac, s, scale
+
+    def __call__(self, log_theta):
+        """(J, dJ/dlog(theta) (d,))."""
+        _, fac, s, scale = self._factor(np.exp(log_theta))
+        if fac is None:
+            # push toward shorter length scales, where R is better conditioned
+            return _PENALTY, np.full(self.d, float(self.ys.shape[0]))
+        w = _cho_inverse(fac.chol)
+        w -= np.outer(fac.alpha, fac.alpha) / fac.sigma2
+        if self.code == 2:
+            r = np.sqrt(s)
+            dfac = (5.0 / 3.0) * (1.0 + _SQRT5 * r) * np.exp(-_SQRT5 * r)
+        else:
+            dfac = fac.corr
+        w *= dfac
+        grad = 0.5 * (self.flat @ w.ravel()) * scale
+        return fac.objective, grad
+
+
+def _check_matrix(name: str, a: np.ndarray, ndim: int) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != ndim:
+        want = "(n, d)" if ndim == 2 else "(n,)"
+        raise ValueError(f"Kriging: {name} must have shape {want}, got {a.shape}")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        rows = np.unique(np.nonzero(bad)[0])[:10].tolist()
+        raise ValueError(f"Kriging: {name} contains NaN or inf (rows {rows})")
+    return a
+
+
+class Kriging:
+    """Universal Kriging regressor (scikit-learn-like).
+
+    Parameters
+    ----------
+    trend : total polynomial order of the trend, 0..3.
+    correlation : "gaussian", "exponential" or "matern52" (definitions in the module docstring).
+    n_starts : number of L-BFGS-B starts in log(theta) (start 0 at the best isotropic theta,
+        the others log-normal perturbations of it, seeded by ``seed``).
+    seed : seed of the start points.
+    nugget : added to the correlation matrix diagonal (relative to the process variance).
+    theta_bounds : (min, max) length scale in unit-box units for the optimisation.
+    theta : (d,) fixed length scales: no optimisation (used for comparisons and LOO checks).
+    bounds : optional (lower (d,), upper (d,)) input box in input units; default: the training
+        data's min/max per column.
+    maxiter : L-BFGS-B iteration limit per start.
+    blas_threads : BLAS threads while fitting (default 1; None leaves the library default).
+        On the 2-core machine here, multi-threaded OpenBLAS made 600x600 Cholesky/QR 4-20x
+        slower than one thread (65 ms vs 2.9 ms), and parallel static analyses want the cores.
+
+    Attributes after ``fit``: ``theta_`` (d,), ``beta_`` (p,), ``alpha_`` (n,), ``sigma2_``
+    (output units²), ``nugget_used_``, ``neg_log_likelihood_``, ``lower_``, ``upper_``, ``X_``,
+    ``y_``, ``exponents_`` (p, d), ``fit_s_``, ``n_evaluations_``.
+    """
+
+    def __init__(
+        self,
+        trend: int = 3,
+        correlation: str = "gaussian",
+        n_starts: int = 4,
+        seed: int = 0,
+        nugget: float = 1e-12,
+        theta_bounds: tuple[float, float] = (1e-2, 1e1),
+        theta=None,
+        bounds=None,
+        maxiter: int = 100,
+        blas_threads: int | None = 1,
+    ):
+        if trend not in (0, 1, 2, 3):
+            raise ValueError(f"Kriging: trend must be 0, 1, 2 or 3, got {trend!r}")
+        if correlation not in _CODE:
+            raise ValueError(f"Kriging: correlation must be one of {CORRELATIONS}, got {correlation!r}")
+        if int(n_starts) != n_starts or n_starts < 1:
+            raise ValueError(f"Kriging: n_starts must be a positive integer, got {n_starts!r}")
+        if not (0.0 <= nugget <= _MAX_NUGGET):
+            raise ValueError(f"Kriging: nugget must be in [0, {_MAX_NUGGET}], got {nugget!r}")
+        lo, hi = (float(v) for v in theta_bounds)
+        if not (0.0 < lo < hi < math.inf):
+            raise ValueError(f"Kriging: theta_bounds must satisfy 0 < min < max, got {theta_bounds!r}")
+        self.trend = int(trend)
+        self.correlation = correlation
+        self.n_starts = int(n_starts)
+        self.seed = int(seed)
+        self.nugget = float(nugget)
+        self.theta_bounds = (lo, hi)
+        self.theta = None if theta is None else np.asarray(theta, dtype=np.float64)
+        self.bounds = bounds
+        self.maxiter = int(maxiter)
+        self.blas_threads = blas_threads
+        self._stack = None
+
+    def _blas_limit(self):
+        if self.blas_threads is None or threadpool_limits is None:
+            return contextlib.nullcontext()
+        return threadpool_limits(limits=int(self.blas_threads), user_api="blas")
+
+    # ------------------------------------------------------------------ fitting
+    def _scaled(self, x: np.ndarray) -> np.ndarray:
+        return (x - self.lower_) / (self.upper_ - self.lower_)
+
+    def fit(self, X, y) -> "Kriging":
+        """Fit to X (n, d) in input units and y (n,) in output units; returns self."""
+        X = _check_matrix("X", X, 2)
+        y = _check_matrix("y", y, 1)
+        n, d = X.shape
+        if y.shape[0] != n:
+            raise ValueError(f"Kriging: X has {n} rows but y has {y.shape[0]} values")
+        p = n_trend_terms(d, self.trend)
+        if n <= p:
+            raise ValueError(
+                f"Kriging: n = {n} training points must exceed the {p} terms of a trend of order "
+                f"{self.trend} in {d}-D"
+            )
+        if self.bounds is None:
+            lower, upper = X.min(axis=0), X.max(axis=0)
+        else:
+            lower = np.asarray(self.bounds[0], dtype=np.float64)
+            upper = np.asarray(self.bounds[1], dtype=np.float64)
+            if lower.shape != (d,) or upper.shape != (d,):
+                raise ValueError(f"Kriging: bounds must be two arrays of shape ({d},)")
+        flat = np.flatnonzero(~(upper > lower))
+        if flat.size:
+            raise ValueError(
+                f"Kriging: input column(s) {flat.tolist()} have an empty range "
+                f"(lower={lower[flat]}, upper={upper[flat]}); pass bounds= or drop the column"
+            )
+        if self.theta is not None and (self.theta.shape != (d,) or np.any(~(self.theta > 0))):
+            raise ValueError(f"Kriging: theta must be {d} positive length scales, got {self.theta}")
+
+        with self._blas_limit():
+            return self._fit(X, y, lower, upper)
+
+    def _fit(self, X, y, lower, upper) -> "Kriging":
+        n, d = X.shape
+        start = time.perf_counter()
+        code = _CODE[self.correlation]
+        self.lower_, self.upper_, self.X_, self.y_ = lower, upper, X, y
+        self.exponents_ = trend_exponents(d, self.trend)
+        u = self._scaled(X)
+        f = _trend_matrix(2.0 * u - 1.0, self.exponents_)
+        y_mean = float(y.mean())
+        y_std = float(y.std()) or 1.0
+        ys = (y - y_mean) / y_std
+        diff = np.abs(u.T[:, :, None] - u.T[:, None, :])  # (d, n, n)
+        dist_pow = diff if code == 1 else diff * diff
+        del diff
+
+        self.n_evaluations_ = 0
+        if self.theta is not None:
+            theta = self.theta.copy()
+        else:
+            theta = self._optimise(code, dist_pow, f, ys, d)
+        power = 1 if code == 1 else 2
+        s = np.tensordot(theta ** (-power), dist_pow, axes=1)
+        nugget = self.nugget
+        fac = _factorise(code, s, f, ys, nugget)
+        while fac is None and nugget < _MAX_NUGGET:
+            nugget = max(10.0 * nugget, 1e-12)
+            fac = _factorise(code, s, f, ys, nugget)
+        if fac is None:
+            raise ValueError(
+                f"Kriging: correlation matrix not positive definite even with nugget {nugget:g} "
+                f"(duplicate training points, or trend terms that the points cannot separate?)"
+            )
+        self.theta_ = theta
+        self.nugget_used_ = nugget
+        self.beta_ = fac.beta * y_std
+        self.beta_[0] += y_mean  # row 0 of the exponents is the constant term
+        self.alpha_ = fac.alpha * y_std
+        self.sigma2_ = fac.sigma2 * y_std**2
+        self.neg_log_likelihood_ = fac.objective + 0.5 * n * math.log(y_std**2)
+        self._fac = fac
+        self._y_std = y_std
+        self._stack = None
+        self.fit_s_ = time.perf_counter() - start
+        return self
+
+    def _optimise(self, code, dist_pow, f, ys, d) -> np.ndarray:
+        """Multi-start L-BFGS-B in log(theta). Start 0 is the best isotropic theta (a bounded
+        1-D search, no gradients); the other starts perturb it log-normally (sd 0.7, seeded).
+        Starting near the isotropic optimum keeps L-BFGS-B away from the flat plateau at small
+        theta (R ~ I), where independent random starts were seen to stall at once."""
+        objective = _Objective(code, dist_pow, f, ys, self.nugget)
+        log_lo, log_hi = math.log(self.theta_bounds[0]), math.log(self.theta_bounds[1])
+        iso = scipy.optimize.minimize_scalar(
+            lambda t: objective.value(np.full(d, t)),
+            bounds=(log_lo, log_hi), method="bounded", options={"xatol": 0.05},
+        )
+        rng = np.random.default_rng(self.seed)
+        starts = [np.full(d, iso.x)]
+        starts += [iso.x + rng.normal(0.0, 0.7, d) for _ in range(self.n_starts - 1)]
+        for x0 in starts:
+            scipy.optimize.minimize(
+                objective,
+                np.clip(x0, log_lo, log_hi),
+                jac=True,
+                method="L-BFGS-B",
+                bounds=[(log_lo, log_hi)] * d,
+                options={"maxiter": self.maxiter},
+            )
+        self.n_evaluations_ = objective.evaluations
+        if objective.best[1] is None:
+            raise ValueError(
+                "Kriging: no length scales in theta_bounds gave a positive definite correlation "
+                "matrix; raise nugget or lower theta_bounds"
+            )
+        return objective.best[1]
+
+    # --------------------------------------------------------------- prediction
+    def _require_fitted(self):
+        if not hasattr(self, "theta_"):
+            raise ValueError("Kriging: the model is not fitted; call fit(X, y) first")
+
+    def predict(self, X) -> np.ndarray:
+        """Predictions (m,) in output units at X (m, d) in input units (numpy, chunked)."""
+        self._require_fitted()
+        X = _check_matrix("X", X, 2)
+        d = self.lower_.shape[0]
+        if X.shape[1] != d:
+            raise ValueError(f"Kriging: X must have {d} columns, got {X.shape[1]}")
+        u_train = self._scaled(self.X_)
+        code = _CODE[self.correlation]
+        out = np.empty(X.shape[0])
+        chunk = max(1, 2_000_000 // max(1, u_train.shape[0]))
+        for start in range(0, X.shape[0], chunk):
+            u = self._scaled(X[start : start + chunk])
+            r = _correlation(code, u, u_train, self.theta_)
+            out[start : start + chunk] = _trend_matrix(2.0 * u - 1.0, self.exponents_) @ self.beta_ + r @ self.alpha_
+        return out
+
+    def predict_one(self, x) -> float:
+        """Prediction (output units) at one point x (d,) in input units, by the compiled
+        predictor (see KrigingStack)."""
+        if self._stack is None:
+            self._require_fitted()
+            self._stack = KrigingStack([self])
+        return float(self._stack.predict_one(x)[0])
+
+    def loo_residuals(self) -> np.ndarray:
+        """Closed-form leave-one-out residuals y_i - yhat_{-i}(x_i), (n,) in output units, at
+        the fitted length scales and nugget (trend re-estimated without point i; Dubrule 1983):
+        e_i = alpha_i / P_ii with P = R^-1 - R^-1 F (F^T R^-1 F)^-1 F^T R^-1."""
+        self._require_fitted()
+        fac = self._factorisation()
+        with self._blas_limit():
+            rinv_diag = np.diag(_cho_inverse(fac.chol))
+            lq = scipy.linalg.solve_triangular(fac.chol, fac.q, lower=True, trans=1, check_finite=False)
+        p_diag = rinv_diag - np.einsum("ij,ij->i", lq, lq)
+        return fac.alpha * self._y_std / p_diag
+
+    def _factorisation(self) -> _Factorisation:
+        if getattr(self, "_fac", None) is None:
+            # a model loaded by from_dict: refactorise at the stored parameters
+            refit = Kriging(
+                trend=self.trend, correlation=self.correlation, nugget=self.nugget_used_,
+                theta=self.theta_, bounds=(self.lower_, self.upper_),
+            ).fit(self.X_, self.y_)
+            self._fac, self._y_std = refit._fac, refit._y_std
+        return self._fac
+
+    # ------------------------------------------------------------ serialisation
+    def to_dict(self) -> dict:
+        """Plain numpy arrays and JSON-able scalars: everything needed to predict."""
+        self._require_fitted()
+        return {
+            "format": _FORMAT,
+            "format_version": _FORMAT_VERSION,
+            "trend": self.trend,
+            "correlation": self.correlation,
+            "n_starts": self.n_starts,
+            "seed": self.seed,
+            "nugget": self.nugget,
+            "nugget_used": float(self.nugget_used_),
+            "theta_bounds": list(self.theta_bounds),
+            "maxiter": self.maxiter,
+            "neg_log_likelihood": float(self.neg_log_likelihood_),
+            "sigma2": float(self.sigma2_),
+            "theta": self.theta_.copy(),
+            "lower": self.lower_.copy(),
+            "upper": self.upper_.copy(),
+            "X": self.X_.copy(),
+            "y": self.y_.copy(),
+            "exponents": self.exponents_.copy(),
+            "beta": self.beta_.copy(),
+            "alpha": self.alpha_.copy(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Kriging":
+        """Inverse of to_dict; ValueError naming the key for a missing or inconsistent field."""
+        required = ("format", "format_version", "trend", "correlation", "nugget", "nugget_used",
+                    "theta", "lower", "upper", "X", "y", "exponents", "beta", "alpha")
+        missing = [k for k in required if k not in data]
+        if missing:
+            raise ValueError(f"Kriging.from_dict: missing key(s) {missing}")
+        if data["format"] != _FORMAT:
+            raise ValueError(f"Kriging.from_dict: format is {data['format']!r}, expected {_FORMAT!r}")
+        if int(data["format_version"]) > _FORMAT_VERSION:
+            raise ValueError(
+                f"Kriging.from_dict: format_version {data['format_version']} is newer than this "
+                f"kneesim reads ({_FORMAT_VERSION})"
+            )
+        model = cls(
+            trend=int(data["trend"]), correlation=str(data["correlation"]),
+            n_starts=int(data.get("n_starts", 4)), seed=int(data.get("seed", 0)),
+            nugget=float(data["nugget"]), theta_bounds=tuple(data.get("theta_bounds", (1e-2, 1e1))),
+            maxiter=int(data.get("maxiter", 100)),
+        )
+        X = np.asarray(data["X"], dtype=np.float64)
+        n, d = X.shape if X.ndim == 2 else (None, None)
+        p = n_trend_terms(d, model.trend) if d else None
+        shapes = {"X": (n, d), "y": (n,), "theta": (d,), "lower": (d,), "upper": (d,),
+                  "exponents": (p, d), "beta": (p,), "alpha": (n,)}
+        for key, shape in shapes.items():
+            if np.shape(data[key]) != shape or n is None:
+                raise ValueError(f"Kriging.from_dict: {key!r} has shape {np.shape(data[key])}, expected {shape}")
+        model.X_ = X
+        model.y_ = np.asarray(data["y"], dtype=np.float64)
+        model.theta_ = np.asarray(data["theta"], dtype=np.float64)
+        model.lower_ = np.asarray(data["lower"], dtype=np.float64)
+        model.upper_ = np.asarray(data["upper"], dtype=np.float64)
+        model.exponents_ = np.asarray(data["exponents"], dtype=np.int64)
+        model.beta_ = np.asarray(data["beta"], dtype=np.float64)
+        model.alpha_ = np.asarray(data["alpha"], dtype=np.float64)
+        model.nugget_used_ = float(data["nugget_used"])
+        model.sigma2_ = float(data.get("sigma2", math.nan))
+        model.neg_log_likelihood_ = float(data.get("neg_log_likelihood", math.nan))
+        model._fac = None
+        return model
+
+
+# ----------------------------------------------------------------- compiled predictor
+# Reassociation/contraction let LLVM vectorise the distance loops; NaN/inf semantics are kept.
+_FASTMATH = {"reassoc", "contract", "arcp"}
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _stack_predict_one(x, lower, inv_range, u_train_t, alpha, n_train, inv_theta, codes,
+                       exponents, beta, n_terms, max_degree, out):
+    """Evaluate k packed models at one point x (d,); writes out (k,).
+
+    u_train_t is (k, d, n_max): training points transposed so that the inner loop over
+    training points runs over contiguous memory."""
+    k, d, n_max = u_train_t.shape
+    u = np.empty(d)
+    powers = np.empty((d, max_degree + 1))
+    s = np.empty(n_max)
+    for m in range(k):
+        for j in range(d):
+            u[j] = (x[j] - lower[m, j]) * inv_range[m, j]
+            c = 2.0 * u[j] - 1.0
+            powers[j, 0] = 1.0
+            for e in range(1, max_degree + 1):
+                powers[j, e] = powers[j, e - 1] * c
+        acc = 0.0
+        for t in range(n_terms[m]):
+            basis = beta[m, t]
+            for j in range(d):
+                basis *= powers[j, exponents[m, t, j]]
+            acc += basis
+        n = n_train[m]
+        code = codes[m]
+        for i in range(n):
+            s[i] = 0.0
+        for j in range(d):
+            uj = u[j]
+            w = inv_theta[m, j]
+            if code == 1:
+                for i in range(n):
+                    s[i] += abs(uj - u_train_t[m, j, i]) * w
+            else:
+                for i in range(n):
+                    h = (uj - u_train_t[m, j, i]) * w
+                    s[i] += h * h
+        if code == 0:
+            for i in range(n):
+                acc += alpha[m, i] * math.exp(-0.5 * s[i])
+        elif code == 1:
+            for i in range(n):
+                acc += alpha[m, i] * math.exp(-s[i])
+        else:
+            for i in range(n):
+                r = math.sqrt(s[i])
+                acc += alpha[m, i] * (1.0 + 2.23606797749979 * r + (5.0 / 3.0) * s[i]) * math.exp(
+                    -2.23606797749979 * r
+                )
+        out[m] = acc
+
+
+class KrigingStack:
+    """Several fitted Kriging models with the same input dimension d, packed into arrays and
+    evaluated together at one point by one compiled (numba, cached) call.
+
+    ``predict_one(x)`` -> (k,) predictions in each model's output units, x (d,) in input units
+    (each model applies its own input box). ``to_arrays()`` gives the packed arrays.
+    """
+
+    def __init__(self, models):
+        models = list(models)
+        if not models:
+            raise ValueError("KrigingStack: needs at least one fitted model")
+        for model in models:
+            model._require_fitted()
+        d = models[0].lower_.shape[0]
+        dims = [m.lower_.shape[0] for m in models]
+        if any(v != d for v in dims):
+            raise ValueError(f"KrigingStack: all models must have the same input dimension, got {dims}")
+        k = len(models)
+        n_max = max(m.X_.shape[0] for m in models)
+        p_max = max(m.beta_.shape[0] for m in models)
+        self.d, self.k = d, k
+        self.lower = np.array([m.lower_ for m in models])
+        self.inv_range = np.array([1.0 / (m.upper_ - m.lower_) for m in models])
+        self.u_train_t = np.zeros((k, d, n_max))
+        self.alpha = np.zeros((k, n_max))
+        self.exponents = np.zeros((k, p_max, d), dtype=np.int64)
+        self.beta = np.zeros((k, p_max))
+        for i, m in enumerate(models):
+            n, p = m.X_.shape[0], m.beta_.shape[0]
+            self.u_train_t[i, :, :n] = m._scaled(m.X_).T
+            self.alpha[i, :n] = m.alpha_
+            self.exponents[i, :p] = m.exponents_
+            self.beta[i, :p] = m.beta_
+        self.n_train = np.array([m.X_.shape[0] for m in models], dtype=np.int64)
+        self.n_terms = np.array([m.beta_.shape[0] for m in models], dtype=np.int64)
+        self.inv_theta = np.array([1.0 / m.theta_ for m in models])
+        self.codes = np.array([_CODE[m.correlation] for m in models], dtype=np.int64)
+        self.max_degree = int(max(m.trend for m in models))
+
+    def predict_one(self, x, out=None) -> np.ndarray:
+        """(k,) predictions at x (d,) in input units; ``out`` (k,) float64 may be reused."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape != (self.d,):
+            raise ValueError(f"KrigingStack.predict_one: x must have shape ({self.d},), got {x.shape}")
+        if out is None:
+            out = np.empty(self.k)
+        _stack_predict_one(x, self.lower, self.inv_range, self.u_train_t, self.alpha, self.n_train,
+                           self.inv_theta, self.codes, self.exponents, self.beta, self.n_terms,
+                           self.max_degree, out)
+        return out
+
+
+# -------------------------------------------------------------------- model selection
+def select_by_cv(X, y, trends=(0, 1, 2, 3), correlations=CORRELATIONS, **kw):
+    """Fit every (trend, correlation) pair and pick the lowest closed-form LOO RMSE.
+
+    ``kw`` goes to ``Kriging`` (n_starts, seed, nugget, theta_bounds, bounds, maxiter).
+    Returns (best fitted Kriging, table): table is a list of dicts, one per pair, with keys
+    trend, correlation, loo_rmse, loo_max_abs (output units), neg_log_likelihood, theta (list),
+    nugget_used, fit_s, and ``skipped`` (reason) for pairs that could not be fitted (too few
+    points for the trend).
+    """
+    X = _check_matrix("X", X, 2)
+    y = _check_matrix("y", y, 1)
+    table, best, best_rmse = [], None, math.inf
+    for correlation in correlations:
+        for trend in trends:
+            row = {"trend": int(trend), "correlation": correlation}
+            p = n_trend_terms(X.shape[1], trend)
+            if X.shape[0] <= p:
+                row["skipped"] = f"n = {X.shape[0]} <= {p} trend terms"
+                table.append(row)
+                continue
+            model = Kriging(trend=trend, correlation=correlation, **kw).fit(X, y)
+            loo = model.loo_residuals()
+            rmse = float(np.sqrt(np.mean(loo**2)))
+            row.update(
+                loo_rmse=rmse,
+                loo_max_abs=float(np.max(np.abs(loo))),
+                neg_log_likelihood=float(model.neg_log_likelihood_),
+                theta=model.theta_.tolist(),
+                nugget_used=float(model.nugget_used_),
+                fit_s=float(model.fit_s_),
+            )
+            table.append(row)
+            if rmse < best_rmse:
+                best, best_rmse = model, rmse
+    if best is None:
+        raise ValueError(f"select_by_cv: no (trend, correlation) pair could be fitted with n = {X.shape[0]}")
+    return best, table

@@ -1,0 +1,239 @@
+"""Universal Kriging: interpolation, polynomial reproduction, closed-form LOO vs brute force,
+agreement with OpenTURNS at fixed length scales, CV selection, serialisation, compiled
+predictor, gradient of the likelihood, and input errors."""
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import approx_fprime
+
+from kneesim.surrogate import kriging as K
+from kneesim.surrogate.kriging import CORRELATIONS, Kriging, KrigingStack, select_by_cv, trend_exponents
+
+LOWER = np.array([-2.0, 0.0, 10.0])
+UPPER = np.array([2.0, 5.0, 12.0])
+
+
+def smooth(x):
+    return np.sin(x[:, 0]) * x[:, 1] + np.cos(x[:, 2]) * x[:, 0] ** 2
+
+
+def sample(n, seed, lower=LOWER, upper=UPPER):
+    rng = np.random.default_rng(seed)
+    return lower + rng.random((n, lower.size)) * (upper - lower)
+
+
+def random_cubic(x, seed):
+    """A random polynomial of total degree 3 in the raw inputs x (n, d)."""
+    exps = trend_exponents(x.shape[1], 3)
+    coef = np.random.default_rng(seed).normal(size=exps.shape[0])
+    return np.prod(x[:, None, :] ** exps[None], axis=2) @ coef
+
+
+def test_trend_exponents_count():
+    assert trend_exponents(6, 3).shape == (84, 6)
+    assert trend_exponents(6, 0).tolist() == [[0] * 6]
+    assert K.n_trend_terms(6, 2) == trend_exponents(6, 2).shape[0] == 28
+
+
+@pytest.mark.parametrize("correlation", CORRELATIONS)
+def test_interpolates_training_data(correlation):
+    x = sample(40, 0)
+    y = smooth(x)
+    model = Kriging(trend=2, correlation=correlation, n_starts=2).fit(x, y)
+    span = np.ptp(y)
+    np.testing.assert_allclose(model.predict(x), y, rtol=0, atol=1e-6 * span)
+    # the residual is exactly nugget * alpha (see module docstring)
+    np.testing.assert_allclose(y - model.predict(x), model.nugget_used_ * model.alpha_, atol=1e-9 * span)
+
+
+@pytest.mark.parametrize("correlation", CORRELATIONS)
+def test_reproduces_cubic_polynomial(correlation):
+    x = sample(40, 1)
+    y = random_cubic(x, 7)
+    model = Kriging(trend=3, correlation=correlation, n_starts=1).fit(x, y)
+    x_new = sample(25, 2, LOWER - 0.5, UPPER + 0.5)  # also slightly outside the box
+    y_new = random_cubic(x_new, 7)
+    np.testing.assert_allclose(model.predict(x_new), y_new, rtol=0, atol=1e-7 * np.ptp(y_new))
+    assert np.max(np.abs(model.loo_residuals())) < 1e-7 * np.ptp(y)
+
+
+@pytest.mark.parametrize("correlation", CORRELATIONS)
+@pytest.mark.parametrize("trend", [0, 2])
+def test_closed_form_loo_equals_brute_force(correlation, trend):
+    x = sample(30, 3)
+    y = smooth(x)
+    theta = np.array([0.4, 0.7, 0.3])
+    common = dict(trend=trend, correlation=correlation, theta=theta, bounds=(LOWER, UPPER), nugget=1e-10)
+    loo = Kriging(**common).fit(x, y).loo_residuals()
+    brute = np.empty_like(y)
+    for i in range(y.size):
+        keep = np.arange(y.size) != i
+        brute[i] = y[i] - Kriging(**common).fit(x[keep], y[keep]).predict(x[i : i + 1])[0]
+    np.testing.assert_allclose(loo, brute, rtol=0, atol=1e-6 * np.ptp(y))
+    assert np.max(np.abs(loo)) > 1e-3 * np.ptp(y)  # a non-trivial comparison
+
+
+def _openturns_prediction(ot, x, y, x_new, theta_physical, correlation, exponents):
+    names = [f"x{j}" for j in range(x.shape[1])]
+    monomials = [
+        ot.SymbolicFunction(names, ["*".join(["1"] + [f"x{j}^{e}" for j, e in enumerate(row) if e])])
+        for row in exponents
+    ]
+    model = {
+        "gaussian": lambda: ot.SquaredExponential(theta_physical, [1.0]),
+        "exponential": lambda: ot.AbsoluteExponential(theta_physical, [1.0]),
+        "matern52": lambda: ot.MaternModel(theta_physical, [1.0], 2.5),
+    }[correlation]()
+    fitter = ot.GaussianProcessFitter(ot.Sample(x), ot.Sample(y[:, None]), model, ot.Basis(monomials))
+    fitter.setOptimizeParameters(False)
+    fitter.run()
+    regression = ot.GaussianProcessRegression(fitter.getResult())
+    regression.run()
+    return np.array(regression.getResult().getMetaModel()(ot.Sample(x_new))).ravel()
+
+
+@pytest.mark.parametrize("correlation", CORRELATIONS)
+@pytest.mark.parametrize("trend", [0, 1, 3])
+def test_matches_openturns_at_fixed_length_scales(correlation, trend):
+    ot = pytest.importorskip("openturns", reason="openturns (test extra) is not installed")
+    x = sample(50, 4)
+    y = smooth(x)
+    x_new = sample(20, 5)
+    theta = np.array([0.4, 0.7, 0.3])  # unit-box length scales
+    # OpenTURNS nugget factor default is 1e-12, as here; it works in raw input units, so its
+    # scale is theta * (upper - lower), and its monomial basis is in raw inputs.
+    model = Kriging(trend=trend, correlation=correlation, theta=theta, bounds=(LOWER, UPPER), nugget=1e-12)
+    ours = model.fit(x, y).predict(x_new)
+    theirs = _openturns_prediction(ot, x, y, x_new, (theta * (UPPER - LOWER)).tolist(), correlation, model.exponents_)
+    np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-6 * np.max(np.abs(theirs)))
+
+
+def test_select_by_cv_picks_cubic_for_cubic_data():
+    lower, upper = np.zeros(2), np.array([3.0, 1.0])
+    x = sample(40, 6, lower, upper)
+    y = random_cubic(x, 11)
+    best, table = select_by_cv(x, y, n_starts=1)
+    assert best.trend == 3
+    assert len(table) == 12
+    assert {(row["trend"], row["correlation"]) for row in table} == {
+        (t, c) for t in range(4) for c in CORRELATIONS
+    }
+    cubic = [r["loo_rmse"] for r in table if r["trend"] == 3]
+    others = [r["loo_rmse"] for r in table if r["trend"] < 3]
+    assert max(cubic) < 1e-3 * min(others)
+    json.dumps(table)  # the table is JSON-able as it stands
+
+
+def test_select_by_cv_skips_trends_with_too_few_points():
+    x = sample(12, 7)
+    best, table = select_by_cv(x, smooth(x), trends=(1, 3), correlations=("gaussian",), n_starts=1)
+    assert best.trend == 1
+    assert "skipped" in table[1] and "20 trend terms" in table[1]["skipped"]
+
+
+def test_to_dict_from_dict_round_trip_exact():
+    x = sample(40, 8)
+    y = smooth(x)
+    model = Kriging(trend=2, correlation="matern52", n_starts=1).fit(x, y)
+    data = model.to_dict()
+    scalars = {k: v for k, v in data.items() if not isinstance(v, np.ndarray)}
+    json.dumps(scalars)
+    restored = Kriging.from_dict({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in data.items()})
+    x_new = sample(30, 9)
+    assert np.array_equal(restored.predict(x_new), model.predict(x_new))
+    assert restored.predict_one(x_new[0]) == model.predict_one(x_new[0])
+    np.testing.assert_allclose(restored.loo_residuals(), model.loo_residuals(), rtol=1e-12, atol=0)
+    for key, value in restored.to_dict().items():
+        assert np.array_equal(value, data[key]) if isinstance(value, np.ndarray) else value == data[key]
+
+
+def test_compiled_predictor_equals_predict():
+    x = sample(50, 10)
+    y = smooth(x)
+    models = [
+        Kriging(trend=t, correlation=c, theta=np.array([0.5, 0.3, 0.8])).fit(x, s * y)
+        for t, c, s in [(3, "gaussian", 1.0), (0, "exponential", -2.0), (2, "matern52", 3.0), (1, "gaussian", 0.5)]
+    ]
+    x_new = sample(20, 11, LOWER - 0.2, UPPER + 0.2)
+    stack = KrigingStack(models)
+    stacked = np.array([stack.predict_one(p) for p in x_new])
+    for i, model in enumerate(models):
+        ref = model.predict(x_new)
+        np.testing.assert_allclose(stacked[:, i], ref, rtol=1e-11, atol=1e-12 * np.abs(ref).max())
+        np.testing.assert_allclose([model.predict_one(p) for p in x_new], ref, rtol=1e-11,
+                                   atol=1e-12 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("correlation", CORRELATIONS)
+def test_likelihood_gradient_matches_finite_differences(correlation):
+    x = sample(40, 12)
+    y = smooth(x)
+    code = K._CODE[correlation]
+    u = (x - LOWER) / (UPPER - LOWER)
+    diff = np.abs(u.T[:, :, None] - u.T[:, None, :])
+    dist_pow = diff if code == 1 else diff**2
+    f = K._trend_matrix(2 * u - 1, trend_exponents(3, 1))
+    objective = K._Objective(code, dist_pow, f, (y - y.mean()) / y.std(), 1e-10)
+    log_theta = np.log([0.3, 0.7, 0.2])
+    analytic = objective(log_theta)[1]
+    numeric = approx_fprime(log_theta, objective.value, 1e-6)
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-4, atol=1e-4 * np.abs(numeric).max())
+
+
+def test_optimised_fit_beats_fixed_theta_in_likelihood():
+    x = sample(40, 13)
+    y = smooth(x)
+    fitted = Kriging(trend=1, n_starts=2).fit(x, y)
+    for theta in ([0.5, 0.5, 0.5], fitted.theta_ * 1.3, fitted.theta_ / 1.3):
+        fixed = Kriging(trend=1, theta=np.asarray(theta)).fit(x, y)
+        assert fitted.neg_log_likelihood_ <= fixed.neg_log_likelihood_ + 1e-9
+
+
+@pytest.mark.parametrize(
+    "x_change, y_change, match",
+    [
+        (lambda x: np.where(np.arange(x.size).reshape(x.shape) == 4, np.nan, x), None, r"X contains NaN"),
+        (None, lambda y: np.where(np.arange(y.size) == 2, np.inf, y), r"y contains NaN or inf \(rows \[2\]\)"),
+        (None, lambda y: y[:-1], r"X has 40 rows but y has 39"),
+        (lambda x: x[:, 0], None, r"X must have shape \(n, d\)"),
+        (lambda x: x[:15], lambda y: y[:15], r"n = 15 training points must exceed the 20 terms"),
+        (lambda x: np.column_stack([x, np.ones(len(x))]), None, r"column\(s\) \[3\] have an empty range"),
+    ],
+)
+def test_bad_fit_inputs(x_change, y_change, match):
+    x = sample(40, 14)
+    y = smooth(x)
+    x = x_change(x) if x_change else x
+    y = y_change(y) if y_change else y
+    with pytest.raises(ValueError, match=match):
+        Kriging(trend=3, theta=np.full(x.shape[1] if x.ndim == 2 else 1, 0.5)).fit(x, y)
+
+
+def test_bad_settings_and_queries():
+    with pytest.raises(ValueError, match="correlation must be one of"):
+        Kriging(correlation="cubic")
+    with pytest.raises(ValueError, match="trend must be"):
+        Kriging(trend=4)
+    with pytest.raises(ValueError, match="not fitted"):
+        Kriging().predict(np.zeros((1, 3)))
+    x = sample(30, 15)
+    model = Kriging(trend=1, theta=np.full(3, 0.5)).fit(x, smooth(x))
+    with pytest.raises(ValueError, match="must have 3 columns"):
+        model.predict(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match=r"x must have shape \(3,\)"):
+        model.predict_one(np.zeros(4))
+    with pytest.raises(ValueError, match="theta must be 3 positive"):
+        Kriging(theta=np.array([1.0, -1.0, 1.0]), trend=0).fit(x, smooth(x))
+    data = model.to_dict()
+    with pytest.raises(ValueError, match=r"missing key\(s\) \['alpha'\]"):
+        Kriging.from_dict({k: v for k, v in data.items() if k != "alpha"})
+    with pytest.raises(ValueError, match="newer"):
+        Kriging.from_dict({**data, "format_version": 99})
+    with pytest.raises(ValueError, match="'beta' has shape"):
+        Kriging.from_dict({**data, "beta": data["beta"][:-1]})
+    other = Kriging(trend=0, theta=np.full(2, 0.5)).fit(x[:, :2], smooth(x))
+    with pytest.raises(ValueError, match="same input dimension"):
+        KrigingStack([model, other])
+    assert math.isfinite(model.predict_one(x[0]))
