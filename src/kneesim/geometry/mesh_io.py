@@ -51,6 +51,15 @@ class MeshRepairWarning(UserWarning):
 
 
 def _read_stl(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    # trimesh reads unknown bytes as an empty ASCII STL; tell "not STL" apart from "no triangles"
+    size = path.stat().st_size
+    if size == 0:
+        raise MeshError(f"{path}: the file is empty (0 bytes)")
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+    binary_ok = size >= 84 and 84 + 50 * int.from_bytes(head[80:84], "little") == size
+    if not binary_ok and not head.lstrip().lower().startswith(b"solid"):
+        raise MeshError(f"{path}: not an STL file (neither a binary STL nor ASCII 'solid ...')")
     try:
         loaded = trimesh.load(str(path), file_type="stl", force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for bad bytes; all mean "not STL"
@@ -101,7 +110,7 @@ def load_mesh(path, units: str, role: str) -> trimesh.Trimesh:
     bad = ~np.isfinite(vertices).all(axis=1)
     if bad.any():
         raise MeshError(
-            f"{path}: {int(bad.sum())} vertices are NaN or infinite (first at vertex {int(np.flatnonzero(bad)[0])})"
+            f"{path}: {int(bad.sum())} triangle corners have NaN or infinite coordinates (first at corner {int(np.flatnonzero(bad)[0])})"
         )
     repairs: list[str] = []
     mesh = trimesh.Trimesh(vertices * UNITS[units], faces, process=True)  # merges STL's duplicate vertices
@@ -138,7 +147,8 @@ def load_mesh(path, units: str, role: str) -> trimesh.Trimesh:
         )
     agree, what = _orientation_sign(mesh, role)
     if agree < 1.0 - ORIENTATION_AGREEMENT:
-        mesh.invert()
+        # rebuilt rather than mesh.invert(): in trimesh 5.2 invert() leaves the cached normals stale
+        mesh = trimesh.Trimesh(mesh.vertices, np.ascontiguousarray(mesh.faces[:, ::-1]), process=False)
         repairs.append(f"normals were inverted (expected {what}); flipped all faces")
     elif agree < ORIENTATION_AGREEMENT:
         raise MeshError(
