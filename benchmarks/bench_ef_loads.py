@@ -40,23 +40,26 @@ def ray_batch(model: EFContactModel, pose):
     return lambda: model._scene.run(o, d, dists=model._tfar)
 
 
-def compression_for(model: EFContactModel, target_n: float) -> float:
-    """yt (mm, < 0) at which pure compression gives Fy = target_n, by bisection."""
-    lo, hi = -3.0, 0.0
-    for _ in range(50):
+def with_fy(model: EFContactModel, pose, target_n: float) -> list[float]:
+    """``pose`` with yt (mm) replaced by the one giving Fy = target_n (N), by bisection."""
+    pose = [float(v) for v in pose]
+    lo, hi = -5.0, 5.0
+    for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if model.loads([0.0, mid, 0.0, 0.0, 0.0, 0.0])[1] > target_n:
+        if model.loads([pose[0], mid, *pose[2:]])[1] > target_n:
             lo = mid
         else:
             hi = mid
-    return 0.5 * (lo + hi)
+    pose[1] = 0.5 * (lo + hi)
+    return pose
 
 
 def bench(name: str, model: EFContactModel, calls: int) -> None:
-    yt = compression_for(model, 2600.0)
     for label, pose in (
-        ("2600 N pure compression", [0.0, yt, 0.0, 0.0, 0.0, 0.0]),
-        ("same, 20 deg flexion, 2 mm AP, 3 deg IE", [2.0, yt, 0.0, 0.0, 3.0, 20.0]),
+        ("2600 N, pure compression", with_fy(model, [0, 0, 0, 0, 0, 0], 2600.0)),
+        ("2600 N, 20 deg flex, 2 mm AP, 3 deg IE", with_fy(model, [2, 0, 0, 0, 3, 20], 2600.0)),
+        ("168 N (swing), 58 deg flexion", with_fy(model, [0, 0, 0, 0, 0, 58], 168.0)),
+        ("no contact (yt = +1 mm)", [0.0, 1.0, 0.0, 0.0, 0.0, 0.0]),
     ):
         st = model.evaluate(pose)
         total = median_ms(lambda: model.loads(pose), calls)

@@ -17,6 +17,7 @@ from scipy.integrate import quad
 from kneesim.contact.base import ContactModel
 from kneesim.contact.ef import EFContactModel, EFParameters
 from kneesim.contact.laws import foundation_modulus_mpa, pressure_mpa
+from kneesim.geometry import grid as grid_module
 from kneesim.geometry.grid import LATERAL, MEDIAL, ElementGrid
 from kneesim.geometry.pose import PoseError, pose_rotation
 
@@ -27,13 +28,7 @@ PATCH_MM = 2.0 * np.sqrt(2.0 * R_MM * D_MM - D_MM**2)  # contact patch diameter 
 
 def flat_grid(size_mm: float, n: int) -> ElementGrid:
     """n x n square elements on the plane y = 0 (normals +y), centred on the origin; medial z < 0."""
-    h = size_mm / n
-    x = (np.arange(n) + 0.5) * h - size_mm / 2
-    X, Z = np.meshgrid(x, x, indexing="ij")
-    centers = np.column_stack([X.ravel(), np.zeros(X.size), Z.ravel()])
-    normals = np.tile([0.0, 1.0, 0.0], (X.size, 1))
-    comp = np.where(centers[:, 2] < 0, MEDIAL, LATERAL)
-    return ElementGrid(centers, normals, np.full(X.size, h * h), comp, (n, n))
+    return grid_module.flat_grid(size_mm, size_mm, (n, n // 2))
 
 
 @pytest.fixture(scope="module")
@@ -230,8 +225,8 @@ def test_pickle_round_trip(sphere):
 
 @pytest.fixture(scope="module")
 def builtin_model():
-    parametric = pytest.importorskip("kneesim.geometry.parametric", reason="built-in implant not built yet")
-    pytest.importorskip("kneesim.geometry.grid").build_grid  # noqa: B018
+    from kneesim.geometry import parametric
+
     implant = parametric.builtin_implant()
     return EFContactModel.from_implant(implant, grid_shape=(63, 35))
 
@@ -254,24 +249,15 @@ def test_builtin_pure_compression_symmetric(builtin_model):
 
 
 def test_real_implant_loads_and_seats(dm_dir):
-    mesh_io = pytest.importorskip("kneesim.geometry.mesh_io", reason="mesh loader not built yet")
-    implant = mesh_io.load_implant(
+    from kneesim.geometry.mesh_io import load_implant
+
+    implant = load_implant(
         dm_dir / "femoral_component_contact.stl", dm_dir / "tibial_insert_contact.stl", units="m", seat=True
     )
     model = EFContactModel.from_implant(implant, grid_shape=(63, 35))
     assert model.loads(np.zeros(6))[1] < 100.0  # seated: (nearly) just touching
-    st = model.evaluate([0.0, -0.15, 0.0, 0.0, 0.0, 0.0])
+    st = model.evaluate([0.0, -0.05, 0.0, 0.0, 0.0, 0.0])  # a conforming insert: ~1.5 kN
     assert 100.0 < st.loads[1] < 5000.0, st.loads
     assert st.compartment_loads[MEDIAL, 1] > 0.1 * st.loads[1]
     assert st.compartment_loads[LATERAL, 1] > 0.1 * st.loads[1]
 
-
-@pytest.fixture(scope="module")
-def dm_dir():
-    """The shared real CR implant (same as tests/conftest.py's, kept here while that is absent)."""
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grand_challenge_dm"
-    if not path.is_dir():
-        pytest.skip(f"real implant folder {path} is absent")
-    return path
