@@ -264,7 +264,7 @@ def test_inverted_normals_repaired_mixed_rejected(implant, tmp_path):
 def test_degenerate_faces_removed_or_rejected(implant, tmp_path):
     i = implant.insert
     n = len(i.vertices)
-    extra = np.array([[0, 1, 2]]) * 0 + np.array([[5, 5, 6]])  # repeated corner: zero area
+    extra = np.array([[5, 5, 6]])  # repeated corner: zero area
     line = np.array([[n, n + 1, n + 2]])  # three collinear new vertices
     v = np.concatenate([i.vertices, [[0, -20, 0], [1, -20, 0], [2, -20, 0]]])
     faces = np.concatenate([i.faces, np.repeat(extra, 3, 0), line])
