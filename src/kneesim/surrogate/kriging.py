@@ -6,7 +6,7 @@ anisotropic Gaussian/exponential/Matérn-5/2 correlation, generalised-least-squa
 maximum-likelihood length scales, fitted for 8 outputs in well under two minutes, and then
 evaluated ~10^5 times per dynamic simulation at a few µs per output. SMT's KRG has at most a
 quadratic trend; scikit-learn's GaussianProcessRegressor has no polynomial trend at all;
-OpenTURNS has everything but fits slowly (~21 s per output measured here) and is ~20 µs per
+OpenTURNS has everything but fits slowly (~21 s per output, as reported in issue 4) and ~20 µs per
 call. The maths is in docs/kriging.md; OpenTURNS is the reference in the tests.
 
 Conventions (all in the unit box, see docs/kriging.md):
