@@ -287,7 +287,9 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     meta = {
         "build_settings": settings.to_dict(), "design_space": space.to_dict(),
         "contact": source_desc["spec"] if source_desc["kind"] == "ef" else None, "contact_source": source_desc,
-        "cv_table": cv_table, "chosen": chosen,
+        # Timings stay out of the model file (build_report.json has them): same build, same file.
+        "cv_table": {n: [{k: v for k, v in row.items() if k != "fit_s"} for row in rows] for n, rows in cv_table.items()},
+        "chosen": chosen,
     }
     training = {k: tr[k] for k in ("indices", "inputs", "poses", "loads")}
     model = SurrogateContactModel({n: models[n] for n in ("Fy", "Tx")},
@@ -301,6 +303,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         "n_kept_from_initial": int(np.count_nonzero(kept_idx < settings.n_initial)),
         "n_static_analyses": len(all_done), "n_resumed_from_store": n_resumed,
         "n_rejected_rds": int(np.count_nonzero(~in_rds)),
+        "n_failed_kept": int(len(kept_idx) - len(ok_kept)),
         "n_accepted": len(accepted), "n_failed": len(failed),
         "failed_by_reason": _reasons(all_done),
         "cv_table": cv_table, "chosen": chosen,

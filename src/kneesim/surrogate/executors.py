@@ -50,11 +50,12 @@ def resolve_model(source):
 
 
 @contextlib.contextmanager
-def make_executor(workers: int | None = None, scheduler: str | None = None):
+def make_executor(workers: int | None = None, scheduler: str | None = None, connect_timeout_s: float = 30.0):
     """Context manager yielding an Executor (see the module docstring); shuts it down on exit.
 
     workers: local processes (None = ``os.cpu_count()``; <= 1 = this process). Ignored when
-    ``scheduler`` (a Dask scheduler address, e.g. ``tcp://127.0.0.1:8786``) is given.
+    ``scheduler`` (a Dask scheduler address, e.g. ``tcp://127.0.0.1:8786``) is given;
+    connect_timeout_s: how long to try reaching it (s) before ConnectionError.
     """
     if scheduler:
         try:
@@ -62,7 +63,7 @@ def make_executor(workers: int | None = None, scheduler: str | None = None):
         except ImportError as exc:  # pragma: no cover - dask is a dependency
             raise RuntimeError("--scheduler needs dask.distributed (pip install 'dask[distributed]')") from exc
         try:
-            client = Client(scheduler, timeout=30)
+            client = Client(scheduler, timeout=connect_timeout_s)
         except (OSError, TimeoutError) as exc:
             raise ConnectionError(f"cannot reach the Dask scheduler at {scheduler!r}: {exc}") from exc
         try:

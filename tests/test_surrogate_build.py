@@ -1,0 +1,207 @@
+"""The surrogate build pipeline on the closed-form two-sphere model: screening, held-out accuracy,
+resume after SIGKILL, store robustness, and the process-pool and Dask executors."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from kneesim.contact.analytic import TwoSphereFoundation, synthetic_baseline
+from kneesim.surrogate.build import BuildSettings, build_surrogate, candidates
+from kneesim.surrogate.design_space import DesignSpace
+from kneesim.surrogate.executors import SerialExecutor, make_executor
+from kneesim.surrogate.static import OUTPUT_NAMES, StaticSettings, run_static_batch, static_analysis
+from kneesim.surrogate.store import STORE_NAME, StaticStore, StoreMismatchError
+
+MODEL = TwoSphereFoundation()
+SMALL = BuildSettings(n_candidates=400, n_initial=60, trends=(1, 2), correlations=("gaussian",))
+
+
+@pytest.fixture(scope="module")
+def baseline():
+    return synthetic_baseline(MODEL)
+
+
+@pytest.fixture(scope="module")
+def built(baseline, tmp_path_factory):
+    out = tmp_path_factory.mktemp("surrogate")
+    model, report = build_surrogate(baseline, MODEL, out, SMALL, executor=SerialExecutor(), progress=False)
+    return out, model, report
+
+
+def test_report_counts_are_consistent(built, baseline):
+    out, model, report = built
+    on_disk = json.loads((out / "build_report.json").read_text())
+    for key in ("n_candidates", "n_initial", "n_screened_kept", "n_accepted", "n_failed", "cv_table",
+                "chosen", "build_s", "static_analyses_s"):
+        assert key in on_disk
+    assert report["n_candidates"] == 400 and report["n_initial"] == 60
+    assert report["n_accepted"] + report["n_rejected_rds"] + report["n_failed_kept"] == report["n_screened_kept"]
+    # Every point analysed once: the initial ones plus the kept ones not among them.
+    assert report["n_static_analyses"] == 60 + report["n_screened_kept"] - report["n_kept_from_initial"]
+    assert len(model.training["indices"]) == report["n_accepted"]
+    # The screening is the RDS test applied to the initial models' predictions: re-derive it.
+    space = DesignSpace.from_dict(on_disk["design_space"])
+    store = StaticStore(out / STORE_NAME, fingerprint=_fingerprint(out))
+    kept_final = {i for i, (stage, _) in store.done.items() if stage == "final"}
+    store.close()
+    assert len(kept_final) == report["n_screened_kept"] - report["n_kept_from_initial"]
+    assert all(i >= 60 for i in kept_final)
+    # Accepted training outputs lie inside the reasonable design space.
+    outs = np.column_stack([model.training["loads"][:, [0, 2, 4, 5]], model.training["poses"][:, [1, 3]]])
+    assert not space.outside_margin(OUTPUT_NAMES, outs, SMALL.margin).any()
+    # CV table: one row per (trend, correlation) pair for each of the 8 outputs, chosen = min LOO.
+    for name, rows in report["cv_table"].items():
+        assert len(rows) == 2
+        best = min(rows, key=lambda r: r["loo_rmse"])
+        assert report["chosen"][name]["loo_rmse"] == best["loo_rmse"]
+    assert set(report["chosen"]) == {"Fy", "Tx", *OUTPUT_NAMES}
+
+
+def _fingerprint(out):
+    return json.loads((out / STORE_NAME).read_text().splitlines()[0])["fingerprint"]
+
+
+def test_held_out_static_analyses_agree_with_surrogate(built):
+    out, model, report = built
+    rng = np.random.default_rng(1)
+    inputs = model.training["inputs"]
+    # Held-out samples: midpoints of random pairs of training samples (inside the training set's
+    # region, never one of its points), solved with the contact model itself.
+    pairs = rng.integers(0, len(inputs), size=(40, 2))
+    samples = 0.5 * (inputs[pairs[:, 0]] + inputs[pairs[:, 1]])
+    space = DesignSpace.from_dict(model.meta["design_space"])
+    errors = []
+    for s in samples:
+        r = static_analysis(MODEL, s[:2], *s[2:])
+        assert r.ok
+        errors.append(model.loads(r.pose) - MODEL.loads(r.pose))
+    errors = np.abs(np.array(errors))
+    widths = np.diff(np.array([space.ranges[n] for n in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")]), axis=1).ravel()
+    # All six loads within 2 % of their baseline range (measured here: well under 1 %).
+    assert np.all(errors.max(axis=0) < 0.02 * widths), errors.max(axis=0) / widths
+
+
+def test_store_drops_truncated_last_line_and_refuses_other_builds(tmp_path):
+    path = tmp_path / STORE_NAME
+    rows = candidates(DesignSpace.from_result(synthetic_baseline(MODEL, n=21)), BuildSettings(n_candidates=5, n_initial=5))
+    with StaticStore(path, "abc") as store:
+        run_static_batch(MODEL, rows[:3], [0, 1, 2], store, SerialExecutor())
+    with open(path, "a") as fh:
+        fh.write('{"kind": "static", "stage": "final", "index": 3, "ok": tr')  # killed mid-write
+    with StaticStore(path, "abc") as store:
+        assert sorted(store.done) == [0, 1, 2] and store.n_dropped_partial == 1
+        run_static_batch(MODEL, rows[3:], [3, 4], store, SerialExecutor())
+    with StaticStore(path, "abc") as store:
+        assert sorted(store.done) == [0, 1, 2, 3, 4]
+    with pytest.raises(StoreMismatchError, match="different build"):
+        StaticStore(path, "other")
+
+
+_SLOW_MODULE = textwrap.dedent("""
+    import time
+    from dataclasses import dataclass
+    from kneesim.contact.analytic import TwoSphereFoundation, synthetic_baseline
+    from kneesim.surrogate.build import BuildSettings, build_surrogate
+    from kneesim.surrogate.executors import SerialExecutor
+
+    @dataclass(frozen=True)
+    class Slow(TwoSphereFoundation):
+        delay_s: float = 0.0005  # makes a kill in the middle of the static analyses easy to hit
+        def loads(self, pose):
+            time.sleep(self.delay_s)
+            return super().loads(pose)
+
+    def run(out):
+        s = BuildSettings(n_candidates=200, n_initial=40, trends=(1,), correlations=("gaussian",))
+        build_surrogate(synthetic_baseline(TwoSphereFoundation(), n=41), Slow(), out, s,
+                        executor=SerialExecutor(), progress=False)
+
+    if __name__ == "__main__":
+        import sys
+        run(sys.argv[1])
+""")
+
+
+def _lines(path):
+    try:
+        return path.read_bytes().count(b"\n")
+    except FileNotFoundError:
+        return 0
+
+
+def test_resume_after_sigkill_gives_the_uninterrupted_model(tmp_path, monkeypatch):
+    (tmp_path / "slow_resume_model.py").write_text(_SLOW_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import slow_resume_model
+
+    full, resumed = tmp_path / "full", tmp_path / "resumed"
+    slow_resume_model.run(full)  # uninterrupted reference, in this process
+    n_full = _lines(full / STORE_NAME)
+    cmd = [sys.executable, "-c", f"import sys; sys.path.insert(0, {str(tmp_path)!r}); "
+           f"import slow_resume_model as m; m.run({str(resumed)!r})"]
+    proc = subprocess.Popen(cmd)
+    store = resumed / STORE_NAME
+    deadline = time.time() + 120
+    # Kill in the second stage (after the 40 initial analyses, before the last one).
+    while _lines(store) < 41 + (n_full - 41) // 2 and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    assert proc.poll() is None, "the build finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_killed = _lines(store)
+    assert 41 < n_killed < n_full and not (resumed / "model.json").exists()
+    subprocess.run(cmd, check=True, timeout=300)
+    report = json.loads((resumed / "build_report.json").read_text())
+    assert report["n_resumed_from_store"] >= n_killed - 1  # everything stored before the kill was reused
+    assert _lines(store) == n_full
+    assert (resumed / "arrays.npz").read_bytes() == (full / "arrays.npz").read_bytes()
+    a, b = (json.loads((d / "model.json").read_text()) for d in (full, resumed))
+    assert a == b
+
+
+def test_process_pool_gives_the_serial_results(tmp_path):
+    rows = candidates(DesignSpace.from_result(synthetic_baseline(MODEL, n=21)), BuildSettings(n_candidates=12, n_initial=12))
+    with StaticStore(tmp_path / "serial.jsonl", "x") as s1:
+        serial = run_static_batch(MODEL, rows, range(12), s1, SerialExecutor())
+    with make_executor(workers=2) as ex, StaticStore(tmp_path / "pool.jsonl", "x") as s2:
+        pooled = run_static_batch(MODEL, rows, range(12), s2, ex, chunk_size=3)
+    for i in range(12):
+        np.testing.assert_array_equal(serial[i].loads, pooled[i].loads)
+        assert serial[i].yt_mm == pooled[i].yt_mm
+
+
+def test_dask_local_cluster_gives_the_serial_results(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    rows = candidates(DesignSpace.from_result(synthetic_baseline(MODEL, n=21)), BuildSettings(n_candidates=12, n_initial=12))
+    with StaticStore(tmp_path / "serial.jsonl", "x") as s1:
+        serial = run_static_batch(MODEL, rows, range(12), s1, SerialExecutor())
+    # Loopback TCP (tasks and results are really serialised), no dashboard.
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp",
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        with make_executor(scheduler=cluster.scheduler_address) as ex, StaticStore(tmp_path / "dask.jsonl", "x") as s2:
+            remote = run_static_batch(MODEL, rows, range(12), s2, ex, chunk_size=5)
+    for i in range(12):
+        np.testing.assert_array_equal(serial[i].loads, remote[i].loads)
+        assert serial[i].yt_mm == remote[i].yt_mm
+
+
+def test_unreachable_scheduler_is_a_clear_error():
+    with pytest.raises(ConnectionError, match="127.0.0.1:9"):
+        with make_executor(scheduler="tcp://127.0.0.1:9", connect_timeout_s=2):
+            pass
+
+
+def test_bad_settings_are_rejected():
+    with pytest.raises(ValueError, match="n_initial"):
+        BuildSettings(n_candidates=10, n_initial=20)
+    with pytest.raises(ValueError, match="correlation"):
+        BuildSettings(correlations=("cubic",))
+    assert BuildSettings.from_dict(SMALL.to_dict()) == SMALL
+    assert BuildSettings(static={"tol_fy_n": 0.1}).static == StaticSettings(tol_fy_n=0.1)
