@@ -1,0 +1,148 @@
+"""SurrogateContactModel: loads order, out-of-box counting, file format errors, determinism."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from kneesim.contact.analytic import TwoSphereFoundation, synthetic_baseline
+from kneesim.geometry.pose import PoseError
+from kneesim.surrogate.build import BuildSettings, build_surrogate
+from kneesim.surrogate.executors import SerialExecutor
+from kneesim.surrogate.model import (
+    ARRAYS_NPZ, FORMAT_VERSION, MODEL_JSON, SurrogateFileError, load_surrogate, save_surrogate,
+)
+
+MODEL = TwoSphereFoundation()
+TINY = BuildSettings(n_candidates=150, n_initial=40, trends=(1,), correlations=("gaussian",))
+
+
+def _build(out):
+    return build_surrogate(synthetic_baseline(MODEL, n=41), MODEL, out, TINY, executor=SerialExecutor(), progress=False)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("model")
+    model, report = _build(out)
+    return out, model
+
+
+def _centre(model):
+    return model.training["poses"][np.argsort(model.training["poses"][:, 1])[len(model.training["poses"]) // 2]]
+
+
+def test_loads_follow_the_studys_two_step_evaluation(built):
+    out, model = built
+    q = _centre(model)
+    L = model.loads(q)
+    Fy = model.forward["Fy"].predict(q[None])[0]
+    Tx = model.forward["Tx"].predict(q[None])[0]
+    z = np.array([[Fy, Tx, q[0], q[2], q[4], q[5]]])  # (Fy, Tx, xt, zt, yr, zr), the training order
+    expect = [model.inverse["Fx"].predict(z)[0], Fy, model.inverse["Fz"].predict(z)[0], Tx,
+              model.inverse["Ty"].predict(z)[0], model.inverse["Tz"].predict(z)[0]]
+    np.testing.assert_allclose(L, expect, rtol=1e-8, atol=1e-8)  # compiled vs numpy sums
+    # At a training pose the surrogate reproduces the contact model (Kriging interpolates).
+    np.testing.assert_allclose(L, MODEL.loads(q), rtol=1e-5, atol=1e-5 * np.abs(MODEL.loads(q)).max())
+
+
+def test_out_of_box_queries_are_counted(built):
+    out, model = built
+    model.reset_counters()
+    q = _centre(model)
+    model.loads(q)
+    far = q.copy()
+    far[0] += 100.0  # 100 mm anterior: far outside the training box
+    model.loads(far)
+    model.loads(far)
+    assert (model.query_count, model.out_of_box_count) == (3, 2)
+    model.reset_counters()
+    assert (model.query_count, model.out_of_box_count) == (0, 0)
+    with pytest.raises(PoseError):
+        model.loads([0.0, 1.0, np.nan, 0, 0, 0])
+
+
+def test_save_load_round_trip(built, tmp_path):
+    out, model = built
+    back = load_surrogate(out)
+    q = _centre(model)
+    np.testing.assert_array_equal(back.loads(q), model.loads(q))
+    for k in ("indices", "inputs", "poses", "loads"):
+        np.testing.assert_array_equal(back.training[k], model.training[k])
+    doc = json.loads((out / MODEL_JSON).read_text())
+    for key in ("format_version", "build_settings", "design_space", "cv_table", "chosen", "arrays_sha256"):
+        assert key in doc
+    with np.load(out / ARRAYS_NPZ, allow_pickle=False) as npz:  # plain npz, no pickle
+        assert "train.poses" in npz.files and "Fy.alpha" in npz.files
+    save_surrogate(back, tmp_path / "again")  # re-saving gives the same bytes
+    assert (tmp_path / "again" / ARRAYS_NPZ).read_bytes() == (out / ARRAYS_NPZ).read_bytes()
+
+
+def _copy(src, dst):
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_corrupt_arrays_fail_the_checksum(built, tmp_path):
+    d = _copy(built[0], tmp_path / "m")
+    data = bytearray((d / ARRAYS_NPZ).read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (d / ARRAYS_NPZ).write_bytes(bytes(data))
+    with pytest.raises(SurrogateFileError, match="arrays.npz.*checksum"):
+        load_surrogate(d)
+
+
+def test_truncated_arrays_are_reported_even_with_a_matching_checksum(built, tmp_path):
+    import hashlib
+
+    d = _copy(built[0], tmp_path / "m")
+    data = (d / ARRAYS_NPZ).read_bytes()[:1000]
+    (d / ARRAYS_NPZ).write_bytes(data)
+    with pytest.raises(SurrogateFileError, match="checksum"):
+        load_surrogate(d)
+    doc = json.loads((d / MODEL_JSON).read_text())
+    doc["arrays_sha256"] = hashlib.sha256(data).hexdigest()
+    (d / MODEL_JSON).write_text(json.dumps(doc))
+    with pytest.raises(SurrogateFileError, match="arrays.npz: cannot be read"):
+        load_surrogate(d)
+
+
+def test_truncated_json_missing_key_and_newer_version(built, tmp_path):
+    d = _copy(built[0], tmp_path / "m")
+    text = (d / MODEL_JSON).read_text()
+    (d / MODEL_JSON).write_text(text[: len(text) // 2])
+    with pytest.raises(SurrogateFileError, match="model.json: corrupt or truncated"):
+        load_surrogate(d)
+    doc = json.loads(text)
+    for mutate, pattern in (
+        (lambda x: x.pop("arrays_sha256"), "missing key 'arrays_sha256'"),
+        (lambda x: x.update(format_version=FORMAT_VERSION + 1), "newer"),
+        (lambda x: x["models"]["Fx"]["arrays"].append("nonexistent"), "lacks"),
+    ):
+        bad = json.loads(text)
+        mutate(bad)
+        (d / MODEL_JSON).write_text(json.dumps(bad))
+        with pytest.raises(SurrogateFileError, match=pattern):
+            load_surrogate(d)
+    (d / MODEL_JSON).write_text(json.dumps(doc))
+    (d / ARRAYS_NPZ).unlink()
+    with pytest.raises(SurrogateFileError, match="arrays.npz: not found"):
+        load_surrogate(d)
+    with pytest.raises(SurrogateFileError, match="not found"):
+        load_surrogate(tmp_path / "nothing")
+
+
+def test_same_inputs_and_seed_give_the_same_model(built, tmp_path):
+    out, model = built
+    _build(tmp_path / "second")
+    assert (tmp_path / "second" / ARRAYS_NPZ).read_bytes() == (out / ARRAYS_NPZ).read_bytes()
+    assert (tmp_path / "second" / MODEL_JSON).read_bytes() == (out / MODEL_JSON).read_bytes()
+
+
+def test_pickles_for_worker_processes(built):
+    import pickle
+
+    out, model = built
+    q = _centre(model)
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(model)).loads(q), model.loads(q))
