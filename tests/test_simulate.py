@@ -157,13 +157,15 @@ def test_fy_tracks_axial_force_and_flexion_is_prescribed():
     flex = np.array([profile.flexion(t)[0] for t in res.time_s])
     np.testing.assert_allclose(res.pose[:, 5], flex, atol=1e-9)
     axial = res.applied[:, 0]
-    # inertia and damping are small: contact Fy balances the axial load to within 1.5 % of its
-    # peak (mostly the SI damping force c_s * dyt/dt, docs/dynamics.md), 0.5 % RMS
+    # Fy - axial = c_s dyt/dt + inertia: with the SI damping force taken out, what is left
+    # (inertia) is within 1 % of the peak load; the damping force itself is a few % (docs/dynamics.md)
+    c_s = MachineParameters().si_damping_Ns_per_mm
+    vy = np.gradient(res.pose[:, 1], res.time_s)
     dev = res.loads[:, 1] - axial
-    assert np.max(np.abs(dev)) < 0.015 * axial.max()
-    assert np.sqrt(np.mean(dev**2)) < 0.005 * axial.max()
-    # and the static start has the exact t = 0 balance
-    assert res.loads[0, 1] == pytest.approx(axial[0], rel=1e-6)
+    assert np.max(np.abs(dev - c_s * vy)) < 0.01 * axial.max()
+    assert np.max(np.abs(dev)) < 0.03 * axial.max()
+    # the static start balances the t = 0 loads (up to the inertia of the prescribed flexion)
+    assert res.loads[0, 1] == pytest.approx(axial[0], rel=1e-3)
     assert res.rhs_evaluations > 0 and res.cpu_s > 0
 
 
@@ -256,6 +258,14 @@ def test_cli_ef_simulation_writes_outputs(tmp_path):
     with open(out / "trajectory.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 101
+    t = np.array([float(r["time_s"]) for r in rows])
     fy = np.array([float(r["Fy_N"]) for r in rows])
     axial = np.array([float(r["axial_force_N"]) for r in rows])
-    assert np.max(np.abs(fy - axial)) < 0.02 * axial.max()
+    vy = np.gradient(np.array([float(r["yt_mm"]) for r in rows]), t)
+    # contact balances the axial load up to the SI damping force and a little inertia
+    c_s = MachineParameters().si_damping_Ns_per_mm
+    assert np.max(np.abs(fy - axial - c_s * vy)) < 0.02 * axial.max()
+    with open(out / "machine.csv") as fh:
+        machine = list(csv.DictReader(fh))
+    assert len(machine) == 101
+    np.testing.assert_allclose([float(r["femoral_si_mm"]) for r in machine], [float(r["yt_mm"]) for r in rows])

@@ -273,7 +273,7 @@ def simulate(
     machine: MachineParameters = MachineParameters(),
     restraint=None,
     cycles: int = 1,
-    solver: str = "BDF",
+    solver: str = "Radau",
     rtol: float = 1e-4,
     atol=None,
     samples_per_cycle: int = 201,
@@ -290,8 +290,8 @@ def simulate(
         ``flexion`` and ``period_s``); None = the built-in ISO 14243-1-like approximation.
     machine: :class:`MachineParameters`. restraint: a
         :class:`kneesim.dynamics.restraints.Restraint`; None = ISO 14243-1:2009 CR preset.
-    solver: ``"BDF"`` (default, fastest in benchmarks/bench_ef_simulation.py), ``"Radau"`` or
-        ``"LSODA"``. rtol (-), atol (scalar or (10,) in state units; None = :func:`default_atol`).
+    solver: ``"Radau"`` (default: fewest contact evaluations and CPU in
+        benchmarks/bench_ef_simulation.py), ``"BDF"`` or ``"LSODA"``. rtol (-), atol (scalar or (10,) in state units; None = :func:`default_atol`).
     samples_per_cycle: output rows per cycle including both ends (>= 101); the grid is even.
     jacobian: ``"contact"`` (5 contact evaluations per Jacobian) or ``"fd"`` (scipy's, 10).
     max_step_s: largest integrator step (s); None = period / 50.
