@@ -1,7 +1,7 @@
 """``kneesim build-surrogate``: build a Kriging surrogate contact model from an EF simulation folder.
 
-The contact model is the one recorded in ``SIMDIR/summary.json`` (``settings.contact``, a
-ContactSpec), unless implant/EF options are given; if the summary records none, options (or
+The contact model is the one recorded in ``SIMDIR/summary.json`` (``settings.contact`` or
+``contact_spec``, a ContactSpec dict), unless implant/EF options are given; if the summary records none, options (or
 ``--builtin``) must say which model the simulation used.
 """
 
@@ -45,12 +45,22 @@ def _options_given(args) -> bool:
             or any(getattr(args, k) is not None for k in ("modulus_mpa", "poisson", "thickness_mm", "law")))
 
 
+def recorded_contact(summary: dict) -> dict | None:
+    """The ContactSpec dict a simulation summary records: ``settings.contact``, or the top-level
+    ``contact_spec`` (or ``contact`` when it is a dict); None if it records none."""
+    settings = summary.get("settings") if isinstance(summary.get("settings"), dict) else {}
+    for value in (settings.get("contact"), summary.get("contact_spec"), summary.get("contact")):
+        if isinstance(value, dict):
+            return value
+    return None
+
+
 def resolve_contact(args, summary: dict, summary_path: Path):
     """The ContactSpec to build from: explicit options, else summary.json's settings.contact."""
     from kneesim.cli.main import CliError
     from kneesim.contact.spec import ContactSpec
 
-    recorded = (summary.get("settings") or {}).get("contact") or summary.get("contact")
+    recorded = recorded_contact(summary)
     if _options_given(args):
         spec = contact_spec_from_args(args)
         if recorded is not None and ContactSpec.from_dict(recorded).key() != spec.key():
