@@ -41,7 +41,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 import scipy.optimize
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 try:  # limits OpenBLAS threads during fitting (see Kriging's blas_threads)
     from threadpoolctl import threadpool_limits
@@ -52,7 +54,11 @@ __all__ = [
     "CORRELATIONS",
     "Kriging",
     "KrigingStack",
+    "fast_expneg",
     "n_trend_terms",
+    "pack_kriging",
+    "predict_record",
+    "record_scratch_size",
     "select_by_cv",
     "trend_exponents",
 ]
@@ -527,69 +533,216 @@ class Kriging:
 
 
 # ----------------------------------------------------------------- compiled predictor
-# Reassociation/contraction let LLVM vectorise the distance loops; NaN/inf semantics are kept.
-_FASTMATH = {"reassoc", "contract", "arcp"}
+# Why exp is written by hand: the one-point predictor costs one exp per training point
+# (n ~ 600 per output, ~3700 per surrogate load evaluation). numba calls libm's scalar exp,
+# which LLVM cannot vectorise, and the llvmlite build here has no SVML (Intel's vector maths
+# library) to substitute, so a loop of math.exp ran ~5-8 µs per output at n = 622, d = 6. The
+# exp below is plain arithmetic on arrays (Cody-Waite range reduction, a degree-12 Taylor
+# polynomial, 2^k assembled in the exponent bits), which LLVM vectorises (AVX2/AVX-512): ~1-2
+# µs per output. Max relative error vs np.exp ~3e-16 over [-700, 0] (tested to <= 1e-14).
+_LOG2E = 1.4426950408889634  # 1 / ln 2
+# ln 2 split so that k * _LN2_HI is exact for |k| < 2^11 (fdlibm's constants)
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+# Adding 1.5 * 2^52 rounds a double |v| < 2^51 to the nearest integer k, which then sits in
+# the low mantissa bits: bits(v + M) - bits(M) = k.
+_ROUND_MAGIC = 6755399441055744.0
+_ROUND_MAGIC_BITS = 0x4338000000000000  # bits of _ROUND_MAGIC, as int64
+_EXP_MAX_ARG = 700.0  # clamp of exp(-x): exp(-700) ~ 1e-304 is normal, 2^k representable
+# 1/j! for j = 12 .. 0 (Horner order); the remainder r^13/13! < 2e-16 for |r| <= ln2/2.
+_EXP_TAYLOR = tuple(1.0 / math.factorial(j) for j in range(12, -1, -1))
+_C12, _C11, _C10, _C9, _C8, _C7, _C6, _C5, _C4, _C3, _C2, _C1, _C0 = _EXP_TAYLOR
+
+# Fast-math flags: reassoc/contract let LLVM vectorise the reductions and fuse multiply-adds.
+# _expneg must NOT get reassoc: it would fold (v + M) - M into v and break the rounding. Flags
+# are per instruction in LLVM, so _expneg keeps its own when inlined into a reassoc loop.
+_FASTMATH = {"reassoc", "contract", "arcp", "nsz"}
+_FASTMATH_EXP = {"contract", "nsz"}
+
+
+@intrinsic
+def _float_bits(typingctx, value):
+    """The int64 with the same 64 bits as the float64 ``value`` (LLVM bitcast: vectorisable,
+    unlike a round trip through a one-element array view)."""
+    if value != types.float64:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+
+    return types.int64(types.float64), codegen
+
+
+@intrinsic
+def _bits_float(typingctx, bits):
+    """The float64 with the same 64 bits as the int64 ``bits``."""
+    if bits != types.int64:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+
+    return types.float64(types.int64), codegen
+
+
+@njit(cache=True, fastmath=_FASTMATH_EXP)
+def _expneg(x):
+    """exp(-x) for float64 x, branch-free so that loops calling it vectorise: with
+    a = -min(x, 700) = k ln2 + r, |r| <= ln2/2, exp(a) = 2^k e^r; 2^k is built in the exponent
+    bits. x > 700 gives exp(-700) (~1e-304, where the clamp keeps 2^k normal); NaN gives NaN."""
+    a = -min(x, _EXP_MAX_ARG)
+    t = a * _LOG2E + _ROUND_MAGIC
+    kf = t - _ROUND_MAGIC  # k = round(a / ln2), exactly
+    r = (a - kf * _LN2_HI) - kf * _LN2_LO
+    p = _C12
+    p = p * r + _C11
+    p = p * r + _C10
+    p = p * r + _C9
+    p = p * r + _C8
+    p = p * r + _C7
+    p = p * r + _C6
+    p = p * r + _C5
+    p = p * r + _C4
+    p = p * r + _C3
+    p = p * r + _C2
+    p = p * r + _C1
+    p = p * r + _C0
+    # bits(t) - bits(M) = k; 2^k has the biased exponent k + 1023 and a zero mantissa
+    return p * _bits_float((_float_bits(t) - (_ROUND_MAGIC_BITS - 1023)) << 52)
 
 
 @njit(cache=True, fastmath=_FASTMATH)
-def _stack_predict_one(x, lower, inv_range, u_train_t, alpha, n_train, inv_theta, codes,
-                       exponents, beta, n_terms, max_degree, out):
-    """Evaluate k packed models at one point x (d,); writes out (k,).
+def fast_expneg(arg, out):
+    """out[i] = exp(-arg[i]) for arg (n,) float64 (see _expneg: args > 700 give exp(-700)).
+    The predictors call the scalar form inline; this array form is what the tests check."""
+    for i in range(arg.shape[0]):
+        out[i] = _expneg(arg[i])
 
-    u_train_t is (k, d, n_max): training points transposed so that the inner loop over
-    training points runs over contiguous memory."""
-    k, d, n_max = u_train_t.shape
-    u = np.empty(d)
-    powers = np.empty((d, max_degree + 1))
-    s = np.empty(n_max)
-    for m in range(k):
-        for j in range(d):
-            u[j] = (x[j] - lower[m, j]) * inv_range[m, j]
-            c = 2.0 * u[j] - 1.0
-            powers[j, 0] = 1.0
-            for e in range(1, max_degree + 1):
-                powers[j, e] = powers[j, e - 1] * c
-        acc = 0.0
-        for t in range(n_terms[m]):
-            basis = beta[m, t]
-            for j in range(d):
-                basis *= powers[j, exponents[m, t, j]]
-            acc += basis
-        n = n_train[m]
-        code = codes[m]
-        for i in range(n):
-            s[i] = 0.0
-        for j in range(d):
-            uj = u[j]
-            w = inv_theta[m, j]
-            if code == 1:
-                for i in range(n):
-                    s[i] += abs(uj - u_train_t[m, j, i]) * w
-            else:
-                for i in range(n):
-                    h = (uj - u_train_t[m, j, i]) * w
-                    s[i] += h * h
-        if code == 0:
+
+# One model packed in one float64 record (everything as floats, so that a whole surrogate
+# fits in one flat array that a compiled ODE right-hand side can take as a raw pointer):
+#   [0] correlation code  [1] d  [2] n  [3] p (trend terms)  [4] record length  [5..7] 0
+#   then, from _REC_HEADER: lower (d), inv_range (d), w (d), beta (p), parent (p), var (p),
+#   ut (d, n) row-major, alpha (n).
+# w and ut carry the length scales and the correlation's constant: ut[j, i] = w_j u_ij with
+# w_j = c / theta_j, c = sqrt(1/2) (gaussian), 1 (exponential), sqrt(5) (matern52), so that the
+# correlation argument is sum_j (w_j u_j - ut[j, i])^2 (|.| for exponential) with no further
+# scaling. Trend basis: b_0 = 1, b_t = b_parent[t] * c_var[t] (monomials by increasing degree,
+# c = 2u - 1): p multiplies instead of p*d.
+_REC_HEADER = 8
+_CORR_SCALE = (math.sqrt(0.5), 1.0, _SQRT5)
+
+
+def _trend_recursion(exponents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(parent (p,), var (p,)) with monomial t = monomial parent[t] * c[var[t]] (t >= 1)."""
+    index = {tuple(row): t for t, row in enumerate(exponents.tolist())}
+    parent = np.zeros(exponents.shape[0])
+    var = np.zeros(exponents.shape[0])
+    for t, row in enumerate(exponents.tolist()):
+        if t == 0:
+            continue
+        j = next(i for i, e in enumerate(row) if e > 0)
+        lower = list(row)
+        lower[j] -= 1
+        parent[t], var[t] = index[tuple(lower)], j
+    return parent, var
+
+
+def pack_kriging(model: "Kriging") -> np.ndarray:
+    """One fitted model as a flat float64 record (layout above); evaluated by
+    :func:`predict_record`. Needs ``record_scratch_size(record)`` floats of scratch."""
+    model._require_fitted()
+    code = _CODE[model.correlation]
+    n, d = model.X_.shape
+    p = model.beta_.shape[0]
+    if model.exponents_[0].any():
+        raise ValueError("pack_kriging: row 0 of the trend exponents must be the constant term")
+    w = _CORR_SCALE[code] / model.theta_
+    ut = (model._scaled(model.X_) * w).T
+    parent, var = _trend_recursion(model.exponents_)
+    body = [model.lower_, 1.0 / (model.upper_ - model.lower_), w, model.beta_, parent, var, ut.ravel(), model.alpha_]
+    length = _REC_HEADER + sum(b.size for b in body)
+    header = np.array([code, d, n, p, length, 0, 0, 0], dtype=np.float64)
+    return np.concatenate([header] + [np.asarray(b, dtype=np.float64).ravel() for b in body])
+
+
+def record_scratch_size(record: np.ndarray) -> int:
+    """Floats of scratch that :func:`predict_record` needs for ``record``: n + p + d."""
+    return int(record[2] + record[3] + record[1])
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def predict_record(x, rec, scratch):
+    """Prediction (output units) of one packed model (``pack_kriging``) at x (d,) in input units.
+
+    rec: the model's record (a slice of a larger array is fine); scratch: >= n + p + d float64,
+    overwritten. Allocates nothing, so it can run inside a numba cfunc on raw-pointer arrays.
+    The distance loop runs once per input over all points (contiguous rows of ut) and the
+    exp loop once, so that LLVM vectorises both."""
+    code = int(rec[0])
+    d = int(rec[1])
+    n = int(rec[2])
+    p = int(rec[3])
+    # Sub-arrays as slices, indexed from 0 by range() counters: with rec[offset + i] numba's
+    # negative-index wraparound check stays in the loop and blocks vectorisation (5x slower).
+    o = _REC_HEADER
+    lower, inv_range, w = rec[o : o + d], rec[o + d : o + 2 * d], rec[o + 2 * d : o + 3 * d]
+    o += 3 * d
+    beta, parent, var = rec[o : o + p], rec[o + p : o + 2 * p], rec[o + 2 * p : o + 3 * p]
+    o += 3 * p
+    ut = rec[o : o + d * n]
+    alpha = rec[o + d * n : o + d * n + n]
+    s = scratch[:n]  # correlation argument
+    basis = scratch[n : n + p]
+    c = scratch[n + p : n + p + d]
+    for j in range(d):
+        c[j] = 2.0 * ((x[j] - lower[j]) * inv_range[j]) - 1.0
+    basis[0] = 1.0
+    acc = beta[0]
+    for m in range(1, p):
+        basis[m] = basis[int(parent[m])] * c[int(var[m])]
+        acc += beta[m] * basis[m]
+    for i in range(n):
+        s[i] = 0.0
+    for j in range(d):
+        uw = (x[j] - lower[j]) * inv_range[j] * w[j]
+        row = ut[j * n : (j + 1) * n]
+        if code == 1:
             for i in range(n):
-                acc += alpha[m, i] * math.exp(-0.5 * s[i])
-        elif code == 1:
-            for i in range(n):
-                acc += alpha[m, i] * math.exp(-s[i])
+                s[i] += abs(uw - row[i])
         else:
             for i in range(n):
-                r = math.sqrt(s[i])
-                acc += alpha[m, i] * (1.0 + 2.23606797749979 * r + (5.0 / 3.0) * s[i]) * math.exp(
-                    -2.23606797749979 * r
-                )
-        out[m] = acc
+                h = uw - row[i]
+                s[i] += h * h
+    if code == 2:
+        for i in range(n):
+            q = math.sqrt(s[i])  # sqrt(5) r
+            acc += alpha[i] * ((1.0 + q + s[i] * (1.0 / 3.0)) * _expneg(q))
+    elif code == 1:
+        for i in range(n):
+            acc += alpha[i] * _expneg(s[i])
+    else:
+        for i in range(n):
+            acc += alpha[i] * _expneg(s[i])
+    return acc
+
+
+@njit(cache=True)
+def _stack_predict_one(x, data, offsets, scratch, out):
+    """Evaluate the k records data[offsets[m]:offsets[m+1]] at x (d,); writes out (k,)."""
+    for m in range(out.shape[0]):
+        out[m] = predict_record(x, data[offsets[m] : offsets[m + 1]], scratch)
 
 
 class KrigingStack:
-    """Several fitted Kriging models with the same input dimension d, packed into arrays and
-    evaluated together at one point by one compiled (numba, cached) call.
+    """Several fitted Kriging models with the same input dimension d, packed into one flat
+    record array (``pack_kriging``) and evaluated together at one point by one compiled (numba,
+    cached) call.
 
     ``predict_one(x)`` -> (k,) predictions in each model's output units, x (d,) in input units
-    (each model applies its own input box). ``to_arrays()`` gives the packed arrays.
+    (each model applies its own input box). Attributes: ``d``, ``k``, ``data`` (concatenated
+    records), ``offsets`` (k + 1,) int64 (record m is data[offsets[m]:offsets[m + 1]]),
+    ``scratch`` (reused by every call: one stack is not for concurrent threads).
     """
 
     def __init__(self, models):
@@ -602,27 +755,11 @@ class KrigingStack:
         dims = [m.lower_.shape[0] for m in models]
         if any(v != d for v in dims):
             raise ValueError(f"KrigingStack: all models must have the same input dimension, got {dims}")
-        k = len(models)
-        n_max = max(m.X_.shape[0] for m in models)
-        p_max = max(m.beta_.shape[0] for m in models)
-        self.d, self.k = d, k
-        self.lower = np.array([m.lower_ for m in models])
-        self.inv_range = np.array([1.0 / (m.upper_ - m.lower_) for m in models])
-        self.u_train_t = np.zeros((k, d, n_max))
-        self.alpha = np.zeros((k, n_max))
-        self.exponents = np.zeros((k, p_max, d), dtype=np.int64)
-        self.beta = np.zeros((k, p_max))
-        for i, m in enumerate(models):
-            n, p = m.X_.shape[0], m.beta_.shape[0]
-            self.u_train_t[i, :, :n] = m._scaled(m.X_).T
-            self.alpha[i, :n] = m.alpha_
-            self.exponents[i, :p] = m.exponents_
-            self.beta[i, :p] = m.beta_
-        self.n_train = np.array([m.X_.shape[0] for m in models], dtype=np.int64)
-        self.n_terms = np.array([m.beta_.shape[0] for m in models], dtype=np.int64)
-        self.inv_theta = np.array([1.0 / m.theta_ for m in models])
-        self.codes = np.array([_CODE[m.correlation] for m in models], dtype=np.int64)
-        self.max_degree = int(max(m.trend for m in models))
+        records = [pack_kriging(m) for m in models]
+        self.d, self.k = d, len(models)
+        self.data = np.concatenate(records)
+        self.offsets = np.cumsum([0] + [r.size for r in records]).astype(np.int64)
+        self.scratch = np.empty(max(record_scratch_size(r) for r in records))
 
     def predict_one(self, x, out=None) -> np.ndarray:
         """(k,) predictions at x (d,) in input units; ``out`` (k,) float64 may be reused."""
@@ -631,9 +768,7 @@ class KrigingStack:
             raise ValueError(f"KrigingStack.predict_one: x must have shape ({self.d},), got {x.shape}")
         if out is None:
             out = np.empty(self.k)
-        _stack_predict_one(x, self.lower, self.inv_range, self.u_train_t, self.alpha, self.n_train,
-                           self.inv_theta, self.codes, self.exponents, self.beta, self.n_terms,
-                           self.max_degree, out)
+        _stack_predict_one(x, self.data, self.offsets, self.scratch, out)
         return out
 
 
