@@ -4,6 +4,7 @@ one-point predictors (one model, a stack of six). Prints measured figures.
     python benchmarks/bench_kriging.py            # ~2-3 min on the 2-core machine
     python benchmarks/bench_kriging.py --quick    # skips the full 12-config CV
     python benchmarks/bench_kriging.py --openturns  # adds one OpenTURNS optimised fit for scale
+    python benchmarks/bench_kriging.py --packed-only  # only the packed surrogate loads (~20 s)
 
 The test function is smooth and anisotropic, like the contact outputs (a steep exponential in
 one input, products, a weakly active input); accuracy figures are on 2000 held-out points.
@@ -19,8 +20,12 @@ import time
 
 import numpy as np
 
+from numba import njit
+
+from kneesim.surrogate.compiled import PackedSurrogate, pack_surrogate, surrogate_loads_packed
 from kneesim.surrogate.hammersley import hammersley
-from kneesim.surrogate.kriging import Kriging, KrigingStack, select_by_cv
+from kneesim.surrogate.kriging import Kriging, KrigingStack, pack_kriging, predict_record, record_scratch_size, select_by_cv
+from kneesim.surrogate.model import SurrogateContactModel
 
 N, D = 600, 6
 
@@ -60,11 +65,87 @@ def compile_cost():
     return imp_cold, first_cold, imp_warm, first_warm
 
 
+@njit(cache=True)
+def _loop_packed(poses, data, reps):
+    """reps calls of surrogate_loads_packed, cycling through poses (m, 6), as a compiled ODE
+    right-hand side makes them (no Python in between). Returns a checksum and the in-box count."""
+    out = np.empty(6)
+    acc, inside = 0.0, 0
+    for r in range(reps):
+        inside += surrogate_loads_packed(poses[r % poses.shape[0]], data, out)
+        acc += out[1]
+    return acc, inside
+
+
+@njit(cache=True)
+def _loop_record(points, rec, scratch, reps):
+    acc = 0.0
+    for r in range(reps):
+        acc += predict_record(points[r % points.shape[0]], rec, scratch)
+    return acc
+
+
+@njit(cache=True)
+def _loop_libm_exp(args, weights, reps):
+    """The cost a numba loop of math.exp would have (one exp per training point)."""
+    acc = 0.0
+    for r in range(reps):
+        for i in range(args.shape[0]):
+            acc += weights[i] * np.exp(-args[i] - 1e-9 * r)
+    return acc
+
+
+def best_of(fn, reps, rounds=5):
+    """Best per-call seconds over rounds (the shared machine's load only ever adds time)."""
+    fn(10)
+    times = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        fn(reps)
+        times.append((time.perf_counter() - start) / reps)
+    return min(times), float(np.median(times))
+
+
+def packed_surrogate(n=622):
+    """Per-call cost of the surrogate's six loads at n training points per output (the study's
+    622): compiled packed call, its Python wrapper, SurrogateContactModel.loads."""
+    rng = np.random.default_rng(3)
+    poses = 2 * hammersley(n, D) - 1
+    y = test_function(poses)
+    z = np.column_stack([y, np.sin(poses[:, 0]) * 3, poses[:, [0, 2, 4, 5]]])  # a stand-in (Fy, Tx, ...)
+    print(f"\n# packed surrogate loads: 6 outputs x n = {n} training points, d = {D}")
+    for label, corrs in [("6 x cubic+gaussian (study)", ["gaussian"] * 6),
+                         ("cubic + gaussian/matern52/exponential", ["gaussian", "matern52", "exponential"] * 2)]:
+        fits = [Kriging(trend=3, correlation=c, theta=np.full(D, 0.5)).fit(poses if i < 2 else z, (i + 1) * y)
+                for i, c in enumerate(corrs)]
+        model = SurrogateContactModel({"Fy": fits[0], "Tx": fits[1]},
+                                      {name: fits[2 + i] for i, name in enumerate(("Fx", "Fz", "Ty", "Tz"))})
+        data = pack_surrogate(model)
+        queries = 0.9 * (2 * rng.random((1000, D)) - 1)
+        compiled, compiled_med = best_of(lambda r: _loop_packed(queries, data, r), 20000)
+        packed = PackedSurrogate(model)
+        wrapper, _ = best_of(lambda r: [packed.loads(queries[i % 1000]) for i in range(r)], 5000)
+        loads, _ = best_of(lambda r: [model.loads(queries[i % 1000]) for i in range(r)], 5000)
+        print(f"{label:40s}: surrogate_loads_packed (compiled loop) {compiled * 1e6:5.2f} us "
+              f"(median {compiled_med * 1e6:5.2f}), PackedSurrogate.loads {wrapper * 1e6:5.1f} us, "
+              f"SurrogateContactModel.loads {loads * 1e6:5.1f} us; packed array {data.nbytes / 1024:.0f} KiB")
+    rec = pack_kriging(fits[0])
+    scratch = np.empty(record_scratch_size(rec))
+    one, _ = best_of(lambda r: _loop_record(queries, rec, scratch, r), 20000)
+    libm, _ = best_of(lambda r: _loop_libm_exp(rng.random(n) * 5, rng.random(n), r), 20000)
+    print(f"one output (predict_record, compiled loop): {one * 1e6:.2f} us; "
+          f"the same number of libm exp calls alone in a numba loop: {libm * 1e6:.2f} us")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="skip the full 12-configuration CV")
     parser.add_argument("--openturns", action="store_true", help="also time one OpenTURNS fit")
+    parser.add_argument("--packed-only", action="store_true", help="only the packed surrogate loads")
     args = parser.parse_args()
+    if args.packed_only:
+        packed_surrogate()
+        return
 
     x = 2 * hammersley(N, D) - 1
     y = test_function(x)
@@ -117,6 +198,7 @@ def main():
     print(f"KrigingStack.predict_one (6 gaussian) : {six * 1e6:6.1f} us  (target <= 30 us)")
     print(f"KrigingStack.predict_one (6 mixed)    : {six_mixed * 1e6:6.1f} us")
     print(f"Kriging.predict, numpy, 1 point       : {numpy_one * 1e6:6.1f} us")
+    packed_surrogate()
     imp_cold, first_cold, imp_warm, first_warm = compile_cost()
     print(f"fresh process: import {imp_cold:.2f} s + first predict_one {first_cold:.2f} s with an empty numba cache; "
           f"import {imp_warm:.2f} s + first predict_one {first_warm:.3f} s from the cache")
