@@ -37,14 +37,38 @@ def test_loads_follow_the_studys_two_step_evaluation(built):
     out, model = built
     q = _centre(model)
     L = model.loads(q)
-    Fy = model.forward["Fy"].predict(q[None])[0]
-    Tx = model.forward["Tx"].predict(q[None])[0]
+    w = model.reduced_pose(q)[None]  # forward models take the pose from the reference-load pose
+    Fy = model.forward["Fy"].predict(w)[0]
+    Tx = model.forward["Tx"].predict(w)[0]
     z = np.array([[Fy, Tx, q[0], q[2], q[4], q[5]]])  # (Fy, Tx, xt, zt, yr, zr), the training order
     expect = [model.inverse["Fx"].predict(z)[0], Fy, model.inverse["Fz"].predict(z)[0], Tx,
               model.inverse["Ty"].predict(z)[0], model.inverse["Tz"].predict(z)[0]]
     np.testing.assert_allclose(L, expect, rtol=1e-8, atol=1e-8)  # compiled vs numpy sums
     # At a training pose the surrogate reproduces the contact model (Kriging interpolates).
     np.testing.assert_allclose(L, MODEL.loads(q), rtol=1e-5, atol=1e-5 * np.abs(MODEL.loads(q)).max())
+
+
+def test_reduced_pose_is_measured_from_the_reference_load_pose(built):
+    out, model = built
+    assert model.reference_load is not None  # the default build uses it
+    q = _centre(model)
+    fy_ref, tx_ref = model.reference_load
+    z = np.array([[fy_ref, tx_ref, q[0], q[2], q[4], q[5]]])
+    ref = q.copy()
+    ref[1] = model.inverse["yt"].predict(z)[0]
+    ref[3] = model.inverse["xr"].predict(z)[0]
+    w = model.reduced_pose(ref)
+    np.testing.assert_allclose(w[[1, 3]], 0.0, atol=1e-9)  # compiled vs numpy sums
+    np.testing.assert_allclose(np.delete(w, [1, 3]), np.delete(ref, [1, 3]))
+    # The contact model itself carries ~the reference load there (the inverse models interpolate
+    # its static analyses), and so does the surrogate.
+    exact = MODEL.loads(ref)
+    span = np.ptp(model.training["loads"], axis=0)
+    assert abs(exact[1] - fy_ref) < 0.03 * span[1]
+    assert abs(model.loads(ref)[1] - exact[1]) < 0.03 * span[1]
+    # Vectorised and single-pose forms agree.
+    np.testing.assert_allclose(model.reduced_poses(np.vstack([q, ref])), np.vstack([model.reduced_pose(q), w]),
+                               rtol=1e-12, atol=1e-12)
 
 
 def test_out_of_box_queries_are_counted(built):

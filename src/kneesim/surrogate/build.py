@@ -62,6 +62,9 @@ class BuildSettings:
     CV candidates of the final models. initial_trend, initial_correlation: the initial models'
     choice (the study's cubic + Gaussian). fit_initial_forward: also fit initial Fy, Tx models.
     n_starts, nugget: Kriging options. static: :class:`StaticSettings` of the solver.
+    reference_load: fit the forward Fy, Tx models on the pose measured from the reference-load
+    pose (mid-range Fy and Tx of the baseline; see :mod:`kneesim.surrogate.model`) - True by
+    default because raw-pose forward models are ~20x less accurate; False: the raw pose.
     chunk_size: static analyses per executor task. workers: local processes when no executor is
     given (None = all cores); does not change the result.
     """
@@ -79,6 +82,7 @@ class BuildSettings:
     fit_initial_forward: bool = False
     n_starts: int = 4
     nugget: float = 1e-10
+    reference_load: bool = True
     static: StaticSettings = field(default_factory=StaticSettings)
     chunk_size: int = 4
     workers: int | None = None
@@ -223,7 +227,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
             return build_surrogate(baseline, contact, out_dir, settings, ex, progress)
 
     from kneesim.surrogate.kriging import n_trend_terms
-    from kneesim.surrogate.model import SurrogateContactModel, save_surrogate
+    from kneesim.surrogate.model import SurrogateContactModel, reduce_poses, save_surrogate
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -280,10 +284,19 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     if len(accepted) < 2:
         raise RuntimeError(f"only {len(accepted)} points accepted after screening; reasons: {_reasons(results)}")
     tr = _training(results, accepted)
-    jobs = {"Fy": (tr["poses"], tr["loads"][:, 1]), "Tx": (tr["poses"], tr["loads"][:, 3])}
-    jobs.update({name: (tr["inputs"], tr["outputs"][:, j]) for j, name in enumerate(OUTPUT_NAMES)})
     pairs = [(t, c) for c in settings.correlations for t in settings.trends]
-    models, cv_table, chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final, CV)")
+    # Inverse models first: their yt, xr give the reference-load pose the forward models use.
+    jobs = {name: (tr["inputs"], tr["outputs"][:, j]) for j, name in enumerate(OUTPUT_NAMES)}
+    models, cv_table, chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
+    reference = None
+    if settings.reference_load:
+        reference = (float(np.mean(space.ranges["Fy"])), float(np.mean(space.ranges["Tx"])))
+    reduced = reduce_poses(tr["poses"], models, reference)
+    jobs = {"Fy": (reduced, tr["loads"][:, 1]), "Tx": (reduced, tr["loads"][:, 3])}
+    fwd, fwd_table, fwd_chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final forward, CV)")
+    models.update(fwd)
+    cv_table = {**fwd_table, **cv_table}
+    chosen = {**fwd_chosen, **chosen}
     meta = {
         "build_settings": settings.to_dict(), "design_space": space.to_dict(),
         "contact": source_desc["spec"] if source_desc["kind"] == "ef" else None, "contact_source": source_desc,
@@ -293,7 +306,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     }
     training = {k: tr[k] for k in ("indices", "inputs", "poses", "loads")}
     model = SurrogateContactModel({n: models[n] for n in ("Fy", "Tx")},
-                                  {n: models[n] for n in OUTPUT_NAMES}, meta, training)
+                                  {n: models[n] for n in OUTPUT_NAMES}, meta, training, reference_load=reference)
     save_surrogate(model, out_dir)
     failed = [r for r in all_done.values() if not r.ok]
     report = {

@@ -10,21 +10,25 @@ Layout of ``data = pack_surrogate(model)`` (float64; integers stored as exact fl
 
 ====================  =====================================================================
 ``data[0]``           ``PACK_MAGIC`` (7040627.0, "kns"), checked on every call
-``data[1]``           ``PACK_VERSION`` (1.0)
+``data[1]``           ``PACK_VERSION`` (2.0)
 ``data[2]``           ``s0``: offset of the scratch area (= payload length)
-``data[3]``           scratch length (6 + the largest record's scratch, n + p + d)
+``data[3]``           scratch length (12 + the largest record's scratch, n + p + d)
 ``data[4]``           total length ``len(data)``
 ``data[5]``           offset of the forward box: lower (6), upper (6) [xt, yt, zt mm, xr, yr, zr deg]
 ``data[6]``           offset of the inverse box: lower (6), upper (6) [Fy N, Tx N·mm, xt, zt mm, yr, zr deg]
 ``data[7:9]``         offsets of the Kriging records Fy, Tx (functions of the pose)
 ``data[9:13]``        offsets of the Kriging records Fx, Fz, Ty, Tz (functions of the inverse inputs)
-``data[13:16]``       0 (reserved)
+``data[13]``          offset of the reference load (Fy_ref N, Tx_ref N·mm), 0 if the model has none
+``data[14:16]``       offsets of the records yt, xr (inverse models giving the reference-load
+                      pose; 0 if no reference load)
 boxes, records        one record per model, as :func:`kneesim.surrogate.kriging.pack_kriging`
                       (its ``record[4]`` is its own length; the layout is documented there:
                       header, lower, inv_range, w, beta, trend recursion, training points
                       transposed and scaled, alpha)
 ``data[s0:s0+6]``     scratch: the inverse inputs z = (Fy, Tx, xt, zt, yr, zr) of this call
-``data[s0+6:]``       scratch for :func:`~kneesim.surrogate.kriging.predict_record`
+``data[s0+6:s0+12]``  scratch: the forward models' input (the reduced pose, see
+                      :meth:`SurrogateContactModel.reduced_pose`)
+``data[s0+12:]``      scratch for :func:`~kneesim.surrogate.kriging.predict_record`
 ====================  =====================================================================
 
 The scratch area is written by every call (so that nothing is allocated per call): ``data``
@@ -38,12 +42,12 @@ from numba import njit
 
 from kneesim.geometry.pose import validate_pose
 from kneesim.surrogate.kriging import pack_kriging, predict_record, record_scratch_size
-from kneesim.surrogate.model import FORWARD_OUTPUTS, LOAD_OUTPUTS, SurrogateContactModel
+from kneesim.surrogate.model import FORWARD_OUTPUTS, LOAD_OUTPUTS, REFERENCE_OUTPUTS, SurrogateContactModel
 
 __all__ = ["PACK_MAGIC", "PACK_VERSION", "PackedSurrogate", "pack_surrogate", "surrogate_loads_packed"]
 
 PACK_MAGIC = 7040627.0  # 0x6B6E73, "kns"
-PACK_VERSION = 1.0
+PACK_VERSION = 2.0
 _HEADER = 16
 _D = 6
 
@@ -51,20 +55,26 @@ _D = 6
 def pack_surrogate(model: SurrogateContactModel) -> np.ndarray:
     """The flat, C-contiguous float64 array (layout in the module docstring) that
     :func:`surrogate_loads_packed` evaluates; a new array, independent of ``model``."""
+    names = FORWARD_OUTPUTS + LOAD_OUTPUTS
     models = [model.forward[n] for n in FORWARD_OUTPUTS] + [model.inverse[n] for n in LOAD_OUTPUTS]
-    for name, m in zip(FORWARD_OUTPUTS + LOAD_OUTPUTS, models):
+    if model.reference_load is not None:
+        names += REFERENCE_OUTPUTS
+        models += [model.inverse[n] for n in REFERENCE_OUTPUTS]
+    for name, m in zip(names, models):
         if m.lower_.shape != (_D,):
             raise ValueError(f"pack_surrogate: model {name!r} has {m.lower_.shape[0]} inputs, expected {_D}")
     records = [pack_kriging(m) for m in models]
     boxes = [np.concatenate([np.asarray(lo, float), np.asarray(hi, float)])
              for lo, hi in (model.forward_box, model.inverse_box)]
-    blocks = boxes + records
+    blocks = boxes + records[:6]
+    if model.reference_load is not None:
+        blocks += [np.asarray(model.reference_load, dtype=float)] + records[6:]
     offsets = np.cumsum([_HEADER] + [b.size for b in blocks])[:-1]
     s0 = int(offsets[-1] + blocks[-1].size)
-    scratch = _D + max(record_scratch_size(r) for r in records)
+    scratch = 2 * _D + max(record_scratch_size(r) for r in records)
     header = np.zeros(_HEADER)
     header[:5] = PACK_MAGIC, PACK_VERSION, s0, scratch, s0 + scratch
-    header[5:13] = offsets
+    header[5:5 + len(offsets)] = offsets
     data = np.concatenate([header] + blocks + [np.zeros(scratch)])
     assert data.size == s0 + scratch
     return data
@@ -90,10 +100,10 @@ def _inside(x, box):
 def surrogate_loads_packed(pose, data, out):
     """Fill out (6,) with the surrogate loads [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at pose (6,)
     [xt, yt, zt mm, xr, yr, zr deg], exactly as ``SurrogateContactModel.loads``: Fy, Tx from
-    the pose, then Fx, Fz, Ty, Tz from z = (Fy, Tx, xt, zt, yr, zr).
+    the (reduced) pose, then Fx, Fz, Ty, Tz from z = (Fy, Tx, xt, zt, yr, zr).
 
     data: ``pack_surrogate(model)`` or a ``numba.carray`` view of it (its scratch area is
-    written). Returns True if the pose is inside the forward box and z inside the inverse box
+    written). Returns True if the (reduced) pose is inside the forward box and z inside the inverse box
     (False also for a NaN pose); out is filled either way. If data is not a packed surrogate
     (magic/version mismatch), out is all NaN and False is returned. No allocation.
     """
@@ -103,9 +113,17 @@ def surrogate_loads_packed(pose, data, out):
         return False
     s0 = int(data[2])
     z = data[s0 : s0 + 6]
-    scratch = data[s0 + 6 : s0 + int(data[3])]
-    fy = predict_record(pose, _record(data, 7), scratch)
-    tx = predict_record(pose, _record(data, 8), scratch)
+    w = data[s0 + 6 : s0 + 12]
+    scratch = data[s0 + 12 : s0 + int(data[3])]
+    for j in range(6):
+        w[j] = pose[j]
+    ref = int(data[13])
+    if ref > 0:  # forward models take the pose measured from the reference-load pose
+        z[0], z[1], z[2], z[3], z[4], z[5] = data[ref], data[ref + 1], pose[0], pose[2], pose[4], pose[5]
+        w[1] -= predict_record(z, _record(data, 14), scratch)
+        w[3] -= predict_record(z, _record(data, 15), scratch)
+    fy = predict_record(w, _record(data, 7), scratch)
+    tx = predict_record(w, _record(data, 8), scratch)
     z[0], z[1], z[2], z[3], z[4], z[5] = fy, tx, pose[0], pose[2], pose[4], pose[5]
     out[0] = predict_record(z, _record(data, 9), scratch)
     out[1] = fy
@@ -115,7 +133,7 @@ def surrogate_loads_packed(pose, data, out):
     out[5] = predict_record(z, _record(data, 12), scratch)
     fwd = int(data[5])
     inv = int(data[6])
-    return _inside(pose, data[fwd : fwd + 12]) and _inside(z, data[inv : inv + 12])
+    return _inside(w, data[fwd : fwd + 12]) and _inside(z, data[inv : inv + 12])
 
 
 class PackedSurrogate:

@@ -6,6 +6,20 @@ parameters ``(xt, yt, zt, xr, yr, zr)``, then ``Fx, Fz, Ty, Tz`` from the sample
 (:data:`kneesim.surrogate.static.SAMPLE_NAMES`). Both groups are evaluated by one compiled
 ``KrigingStack`` call each (a few µs per output).
 
+Reference-load pose (``reference_load``): ``Fy`` is a very stiff function of ``yt`` (tens of kN
+per mm) along a ridge whose height moves by millimetres with flexion and AP position (4 mm over
+the cycle for the built-in implant, whose femoral origin is on the posterior-condyle axis),
+while the load itself moves ``yt`` by only ~0.1 mm. Kriging in raw pose coordinates must then
+resolve a 0.1 mm feature sliding across a 4 mm box, and does so badly (leave-one-out RMSE of
+``Fy`` ~240 N, ``Tx`` ~480 N·mm in the default study). So the forward models take the pose
+measured from the *reference-load pose*: ``yt - yt_ref`` and ``xr - xr_ref``, where
+``(yt_ref, xr_ref)`` are the inverse models' ``yt`` and ``xr`` at ``(Fy_ref, Tx_ref, xt, zt, yr,
+zr)`` - the femoral height and varus-valgus angle at which the contact would carry the reference
+load at this (xt, zt, yr, zr). That is a fixed, smooth change of coordinates built from the same
+static analyses; ``Fy`` and ``Tx`` remain functions of the six pose parameters, now nearly
+one-dimensional load-deflection curves (LOO RMSE ~11 N and ~130 N·mm). It costs one more
+two-output Kriging evaluation per call.
+
 Queries outside the training box (the forward models' pose box, or the inverse models' input
 box) are counted, not warned about per call: ``out_of_box_count`` / ``query_count``, reset by
 ``reset_counters()``; a simulation reports them at its end.
@@ -42,10 +56,11 @@ from kneesim.geometry.pose import validate_pose
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
 
 FORMAT = "kneesim.surrogate"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: optional "reference_load" (version-1 files have none and still load)
 FORWARD_OUTPUTS = ("Fy", "Tx")  # functions of the pose (xt, yt, zt, xr, yr, zr)
 LOAD_OUTPUTS = ("Fx", "Fz", "Ty", "Tz")  # functions of SAMPLE_NAMES, used by loads()
 INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
+REFERENCE_OUTPUTS = ("yt", "xr")  # give the reference-load pose
 POSE_INPUTS = ("xt", "yt", "zt", "xr", "yr", "zr")
 MODEL_JSON, ARRAYS_NPZ = "model.json", "arrays.npz"
 _TRAIN_KEYS = ("indices", "inputs", "poses", "loads")
@@ -69,13 +84,19 @@ class SurrogateContactModel:
     the sample inputs (6,) [Fy N, Tx N·mm, xt mm, zt mm, yr deg, zr deg].
     meta: JSON-able build record (settings, design space, contact spec, CV table, chosen).
     training: {"indices" (n,), "inputs" (n, 6), "poses" (n, 6), "loads" (n, 6)} arrays.
+    reference_load: ``(Fy_ref N, Tx_ref N·mm)``: the forward models take
+    :meth:`reduced_pose` (pose measured from the reference-load pose; needs inverse "yt" and
+    "xr"); None: they take the raw pose.
 
     ``loads`` reuses internal buffers: one instance is not meant to be called from several
     threads at once (processes are fine: it pickles).
     """
 
-    def __init__(self, forward: dict, inverse: dict, meta: dict | None = None, training: dict | None = None):
+    def __init__(self, forward: dict, inverse: dict, meta: dict | None = None, training: dict | None = None,
+                 reference_load=None):
         missing = [n for n in FORWARD_OUTPUTS if n not in forward] + [n for n in LOAD_OUTPUTS if n not in inverse]
+        if reference_load is not None:
+            missing += [n for n in REFERENCE_OUTPUTS if n not in inverse]
         if missing:
             raise ValueError(f"SurrogateContactModel: missing Kriging model(s) for {missing}")
         kr = _kriging_module()
@@ -85,6 +106,15 @@ class SurrogateContactModel:
         self.training = {k: np.asarray(v) for k, v in (training or {}).items()}
         self._fwd = kr.KrigingStack([self.forward[n] for n in FORWARD_OUTPUTS])
         self._inv = kr.KrigingStack([self.inverse[n] for n in LOAD_OUTPUTS])
+        self.reference_load = None
+        self._ref = None
+        if reference_load is not None:
+            ref = np.asarray(reference_load, dtype=float)
+            if ref.shape != (2,) or not np.isfinite(ref).all():
+                raise ValueError(f"reference_load must be two finite numbers (Fy N, Tx N·mm), got {reference_load!r}")
+            self.reference_load = (float(ref[0]), float(ref[1]))
+            self._ref = kr.KrigingStack([self.inverse[n] for n in REFERENCE_OUTPUTS])
+            self._rbuf, self._zr = np.empty(2), np.empty(6)
         # Training boxes (input units): the models' own scaling boxes.
         self.forward_box = (np.max([m.lower_ for m in self.forward.values()], axis=0),
                             np.min([m.upper_ for m in self.forward.values()], axis=0))
@@ -99,19 +129,39 @@ class SurrogateContactModel:
         self.query_count = 0
         self.out_of_box_count = 0
 
+    def reduced_pose(self, pose) -> np.ndarray:
+        """The forward models' input (6,): ``pose`` with ``yt`` and ``xr`` measured from the
+        reference-load pose (mm, deg; see the module docstring). The pose itself when the model
+        has no reference load."""
+        q = np.asarray(pose, dtype=np.float64)
+        if self._ref is None:
+            return q.copy()
+        z = self._zr
+        z[0], z[1], z[2], z[3], z[4], z[5] = *self.reference_load, q[0], q[2], q[4], q[5]
+        yt_ref, xr_ref = self._ref.predict_one(z, self._rbuf)
+        w = q.copy()
+        w[1] -= yt_ref
+        w[3] -= xr_ref
+        return w
+
+    def reduced_poses(self, poses) -> np.ndarray:
+        """:meth:`reduced_pose` of many poses (m, 6) at once (vectorised predict)."""
+        return reduce_poses(poses, self.inverse, self.reference_load)
+
     def loads(self, pose) -> np.ndarray:
         """Loads (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at ``pose`` (6,) [xt, yt, zt mm, xr, yr, zr deg]."""
         q = np.asarray(pose, dtype=np.float64)
         if q.shape != (6,) or not np.isfinite(q).all():
             q = validate_pose(pose)  # raises PoseError with the documented message
-        Fy, Tx = self._fwd.predict_one(q, self._fbuf)
+        w = self.reduced_pose(q)
+        Fy, Tx = self._fwd.predict_one(w, self._fbuf)
         z = self._z
         z[0], z[1], z[2], z[3], z[4], z[5] = Fy, Tx, q[0], q[2], q[4], q[5]
         Fx, Fz, Ty, Tz = self._inv.predict_one(z, self._ibuf)
         self.query_count += 1
         flo, fhi = self.forward_box
         ilo, ihi = self.inverse_box
-        if (q < flo).any() or (q > fhi).any() or (z < ilo).any() or (z > ihi).any():
+        if (w < flo).any() or (w > fhi).any() or (z < ilo).any() or (z > ihi).any():
             self.out_of_box_count += 1
         return np.array([Fx, Fy, Fz, Tx, Ty, Tz])
 
@@ -122,17 +172,32 @@ class SurrogateContactModel:
         return np.column_stack([m.predict(X) for m in self.inverse.values()])
 
     def __reduce__(self):
-        return (_from_parts, (_parts(self.forward), _parts(self.inverse), self.meta, self.training))
+        return (_from_parts, (_parts(self.forward), _parts(self.inverse), self.meta, self.training,
+                              self.reference_load))
+
+
+def reduce_poses(poses, inverse: dict, reference_load) -> np.ndarray:
+    """Poses (m, 6) [mm, deg] with ``yt`` and ``xr`` measured from the reference-load pose:
+    ``inverse["yt"]`` and ``inverse["xr"]`` (fitted Kriging of the sample inputs) evaluated at
+    ``(Fy_ref, Tx_ref, xt, zt, yr, zr)``. ``reference_load`` None: the poses unchanged (a copy)."""
+    P = np.array(np.atleast_2d(poses), dtype=np.float64)
+    if reference_load is None:
+        return P
+    Z = np.column_stack([np.full(len(P), reference_load[0]), np.full(len(P), reference_load[1]),
+                         P[:, 0], P[:, 2], P[:, 4], P[:, 5]])
+    P[:, 1] -= inverse["yt"].predict(Z)
+    P[:, 3] -= inverse["xr"].predict(Z)
+    return P
 
 
 def _parts(models: dict) -> dict:
     return {n: m.to_dict() for n, m in models.items()}
 
 
-def _from_parts(forward: dict, inverse: dict, meta: dict, training: dict) -> SurrogateContactModel:
+def _from_parts(forward: dict, inverse: dict, meta: dict, training: dict, reference_load=None) -> SurrogateContactModel:
     K = _kriging_module().Kriging
     return SurrogateContactModel({n: K.from_dict(d) for n, d in forward.items()},
-                                 {n: K.from_dict(d) for n, d in inverse.items()}, meta, training)
+                                 {n: K.from_dict(d) for n, d in inverse.items()}, meta, training, reference_load)
 
 
 # ------------------------------------------------------------------------ file format
@@ -176,10 +241,11 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
     _write_npz(tmp, arrays)
     digest = _sha256(tmp)
     os.replace(tmp, path / ARRAYS_NPZ)
-    meta = {k: v for k, v in model.meta.items() if k not in ("format", "format_version", "models")}
+    meta = {k: v for k, v in model.meta.items() if k not in ("format", "format_version", "models", "reference_load")}
     doc = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "kneesim_version": __version__,
         **meta,
+        "reference_load": None if model.reference_load is None else list(model.reference_load),
         "models": models,
         "training": sorted(k for k in _TRAIN_KEYS if k in model.training),
         "arrays_file": ARRAYS_NPZ, "arrays_sha256": digest,
@@ -243,8 +309,9 @@ def load_surrogate(path) -> SurrogateContactModel:
         training = {k: arrays[f"train.{k}"] for k in doc["training"]}
     except KeyError as exc:
         raise SurrogateFileError(f"{apath}: missing training array {exc}") from None
-    meta = {k: v for k, v in doc.items() if k not in ("models", "training", "arrays_file", "arrays_sha256")}
+    meta = {k: v for k, v in doc.items()
+            if k not in ("models", "training", "arrays_file", "arrays_sha256", "reference_load")}
     try:
-        return SurrogateContactModel(forward, inverse, meta, training)
+        return SurrogateContactModel(forward, inverse, meta, training, doc.get("reference_load"))
     except ValueError as exc:
         raise SurrogateFileError(f"{jpath}: {exc}") from exc
