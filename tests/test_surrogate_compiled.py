@@ -173,3 +173,37 @@ def test_predict_one_equals_predict_in_6d(correlation, trend):
     ref = m.predict(q)
     got = np.array([m.predict_one(p) for p in q])
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
+@pytest.fixture(scope="module")
+def reference_model(model):
+    """The same synthetic surrogate with inverse yt, xr models and a reference load: the forward
+    models then take the pose measured from the reference-load pose."""
+    poses = LO + (HI - LO) * np.random.default_rng(0).random((N, 6))
+    loads = _true_loads(poses)
+    z = np.column_stack([loads[:, 1], loads[:, 3], poses[:, [0, 2, 4, 5]]])
+    inverse = dict(model.inverse)
+    inverse["yt"] = Kriging(trend=2, correlation="gaussian", theta=np.full(6, 0.6)).fit(z, poses[:, 1])
+    inverse["xr"] = Kriging(trend=2, correlation="matern52", theta=np.full(6, 0.7)).fit(z, poses[:, 3])
+    return SurrogateContactModel(model.forward, inverse, reference_load=(np.median(loads[:, 1]), 0.0))
+
+
+def test_packed_loads_follow_the_reference_load_pose(reference_model):
+    m = reference_model
+    poses = _queries(100, 3)
+    packed = PackedSurrogate(m)
+    got = np.array([packed.loads(q) for q in poses])
+    ref = np.array([m.loads(q) for q in poses])
+    # independent numpy evaluation through the reduced poses
+    w = m.reduced_poses(poses)
+    fy, tx = m.forward["Fy"].predict(w), m.forward["Tx"].predict(w)
+    z = np.column_stack([fy, tx, poses[:, [0, 2, 4, 5]]])
+    independent = np.column_stack([m.inverse["Fx"].predict(z), fy, m.inverse["Fz"].predict(z), tx,
+                                   m.inverse["Ty"].predict(z), m.inverse["Tz"].predict(z)])
+    scale = np.abs(independent).max(axis=0)
+    for j in range(6):
+        np.testing.assert_allclose(got[:, j], ref[:, j], rtol=1e-10, atol=1e-12 * scale[j])
+        np.testing.assert_allclose(got[:, j], independent[:, j], rtol=1e-9, atol=1e-10 * scale[j])
+    assert (packed.query_count, packed.out_of_box_count) == (m.query_count, m.out_of_box_count)
+    # the reduced pose really differs from the pose (else this test would not test the reduction)
+    assert np.abs(w[:, 1] - poses[:, 1]).max() > 0.1 * (HI[1] - LO[1])
