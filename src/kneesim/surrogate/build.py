@@ -49,6 +49,12 @@ from kneesim.surrogate.store import STORE_NAME, StaticStore
 
 REPORT_NAME = "build_report.json"
 ALL_CORRELATIONS = ("gaussian", "exponential", "matern52")
+# Default CV candidates of the final models: the smooth correlations. The exponential kernel's
+# interpolant is only C0 (a kink at every training point): in the default study CV picked it
+# for Fy (raw pose), and the stiff integrator then needed 1682 steps against 508 for EF; with
+# the reference-load pose it ranks last for all eight outputs (LOO table in docs/surrogate.md)
+# while costing 1/6 of the fitting time. It stays available: BuildSettings(correlations=...).
+SMOOTH_CORRELATIONS = ("gaussian", "matern52")
 
 
 @dataclass(frozen=True)
@@ -76,7 +82,7 @@ class BuildSettings:
     hammersley_nested: bool = True
     seed: int = 0
     trends: tuple = (0, 1, 2, 3)
-    correlations: tuple = ALL_CORRELATIONS
+    correlations: tuple = SMOOTH_CORRELATIONS
     initial_trend: int = 3
     initial_correlation: str = "gaussian"
     fit_initial_forward: bool = False
