@@ -1,0 +1,81 @@
+"""A reduced study end to end (small grid, few samples): report structure, tracking, resume."""
+
+import json
+
+import numpy as np
+import pytest
+
+from kneesim.cli.main import main
+from kneesim.contact.spec import ContactSpec
+from kneesim.study.compare import COMPARED
+from kneesim.study.reproduce import StudySettings, reproduce
+
+SMALL = StudySettings(
+    contact=ContactSpec(grid=(31, 17)),
+    build={"n_candidates": 1500, "n_initial": 200, "trends": (1, 2), "correlations": ("gaussian", "matern52"),
+           "n_starts": 1},
+)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    report = reproduce(out, SMALL, workers=1, progress=False)
+    return out, report
+
+
+def test_report_has_the_documented_structure(study):
+    out, report = study
+    on_disk = json.loads((out / "report.json").read_text())
+    for key in ("rmse", "mae", "cpu_s", "speedup", "sampling", "seed_bounds", "settings", "versions"):
+        assert key in on_disk, key
+    assert set(on_disk["rmse"]) == set(COMPARED) == set(on_disk["mae"])
+    assert set(on_disk["cpu_s"]) == {"ef_simulation", "surrogate_simulation", "surrogate_build"}
+    assert on_disk["speedup"] == pytest.approx(on_disk["cpu_s"]["ef_simulation"] / on_disk["cpu_s"]["surrogate_simulation"])
+    assert set(on_disk["sampling"]) == {"n_candidates", "n_initial", "n_screened_kept", "n_accepted", "n_failed"}
+    assert on_disk["sampling"]["n_candidates"] == 1500 and on_disk["sampling"]["n_initial"] == 200
+    check = on_disk["seed_bounds"]["check"]
+    assert set(check["rmse"]) == {"translation_mm", "rotation_deg", "force_N", "torque_Nmm"}
+    assert isinstance(check["all_met"], bool)
+    assert on_disk["settings"]["contact"]["grid"] == [31, 17]
+    assert on_disk["versions"]["kneesim"]
+    for name in ("report.md", "figure1.png", "ef_simulation/trajectory.csv", "surrogate_simulation/trajectory.csv",
+                 "surrogate_model/model.json"):
+        assert (out / name).stat().st_size > 0, name
+    md = (out / "report.md").read_text()
+    assert "| Fy_N |" in md and "study" in md
+
+
+def test_surrogate_tracks_ef_even_in_a_reduced_study(study):
+    _, report = study
+    rmse, mae = report["rmse"], report["mae"]
+    # zr is prescribed: identical in both runs
+    assert mae["zr_deg"] < 1e-9
+    # ~130 training points instead of ~500: motions within a few tenths of a mm and ~2 deg,
+    # Fy within 1 % of its 2600 N peak (the full study's figures are far tighter: README)
+    assert max(rmse[c] for c in ("xt_mm", "yt_mm", "zt_mm")) < 0.4
+    assert max(rmse[c] for c in ("xr_deg", "yr_deg")) < 2.5
+    assert rmse["Fy_N"] < 26.0
+    assert report["cpu_s"]["surrogate_simulation"] > 0 and report["cpu_s"]["ef_simulation"] > 0
+
+
+def test_second_run_reuses_every_stage_and_says_so(study, capsys):
+    out, first = study
+    again = reproduce(out, SMALL, workers=1, progress=True)
+    printed = capsys.readouterr().out
+    assert again["reused_stages"] == ["ef_simulation", "surrogate_build", "surrogate_simulation"]
+    assert printed.count("reusing") == 3
+    # reused stages are read back from their CSV files (12 significant digits)
+    assert again["rmse"] == pytest.approx(first["rmse"], rel=1e-9, abs=1e-9)
+
+
+def test_changed_settings_rerun_the_stages_that_depend_on_them():
+    changed = StudySettings(contact=SMALL.contact, build={**SMALL.build, "margin": 0.2})
+    assert changed.stage_key("ef_simulation") == SMALL.stage_key("ef_simulation")
+    assert changed.stage_key("surrogate_build") != SMALL.stage_key("surrogate_build")
+    assert changed.stage_key("surrogate_simulation") != SMALL.stage_key("surrogate_simulation")
+
+
+def test_cli_reports_a_missing_profile_file(tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path / "o"), "--profile", str(tmp_path / "nope.csv")]) == 2
+    assert "nope.csv" in capsys.readouterr().err
