@@ -66,9 +66,10 @@ def plot_figure1(
         for comp in (MEDIAL, LATERAL):
             sel = grid.compartment == comp
             c = grid.centers[sel]
-            # view from above: ML (z) horizontal, AP (x) vertical
-            sc = ax.scatter(c[:, 2], c[:, 0], c=p[sel], s=4, marker="s", cmap="inferno",
-                            vmin=0.0, vmax=vmax, linewidths=0)
+            # view from above, ML (z) horizontal and AP (x) vertical; each compartment is
+            # triangulated on its own so that no triangle bridges the gap between them
+            sc = ax.tripcolor(c[:, 2], c[:, 0], p[sel], shading="gouraud", cmap="inferno",
+                              vmin=0.0, vmax=vmax)
         ax.set_aspect("equal")
         ax.set_xlabel("z, medial(-) to lateral(+) (mm)")
         ax.set_ylabel("x, posterior to anterior (mm)")
