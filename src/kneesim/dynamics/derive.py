@@ -1,7 +1,11 @@
 """Derive the Stanmore-simulator equations of motion with Kane's method and write them as Python.
 
 Run ``python -m kneesim.dynamics.derive`` to regenerate ``kneesim/dynamics/generated/eom.py``
-(committed, so that importing kneesim never needs sympy and the expressions can be reviewed);
+(committed, so that importing kneesim never needs sympy and the expressions can be reviewed).
+Each expression set is written twice from the same common-subexpression elimination: as
+functions returning lists (``mass_matrix``, ``forcing``: Python callers) and as functions filling
+a preallocated array (``mass_matrix_into``, ``forcing_into``: compiled unchanged by numba in
+``kneesim.dynamics.compiled``);
 ``tests/test_dynamics.py`` checks that regenerating gives the same expressions.
 
 Model (docs/dynamics.md): ground frame N (x anterior, y superior, z lateral).
@@ -105,13 +109,25 @@ def _unpack(names, seq: str) -> str:
     return f"    {', '.join(str(n) for n in names)}, = {seq}\n"
 
 
-def _body(exprs, out_shape: tuple[int, ...]) -> str:
-    """Python source computing ``exprs`` (flat list) with common subexpressions shared."""
+def _index(names, seq: str) -> str:
+    """One indexed read per name: works on arrays inside numba (no tuple unpacking of arrays)."""
+    return "".join(f"    {n} = {seq}[{i}]\n" for i, n in enumerate(names))
+
+
+def _body(exprs, out_shape: tuple[int, ...], into: bool = False) -> str:
+    """Python source computing ``exprs`` (flat list) with common subexpressions shared; returned
+    as (nested) lists, or with ``into`` written into the preallocated array ``out``."""
     repl, reduced = sm.cse(exprs, symbols=sm.numbered_symbols("x"), optimizations="basic")
     printer = PythonCodePrinter({"fully_qualified_modules": False})
     lines = [f"    {sym} = {printer.doprint(ex)}\n" for sym, ex in repl]
     vals = [printer.doprint(ex) for ex in reduced]
-    if len(out_shape) == 2:
+    if into:
+        if len(out_shape) == 2:
+            idx = [f"{i}, {j}" for i in range(out_shape[0]) for j in range(out_shape[1])]
+        else:
+            idx = [str(i) for i in range(out_shape[0])]
+        lines += [f"    out[{k}] = {v}\n" for k, v in zip(idx, vals)]
+    elif len(out_shape) == 2:
         rows = [
             "[" + ", ".join(vals[i * out_shape[1]:(i + 1) * out_shape[1]]) + "]"
             for i in range(out_shape[0])
@@ -150,7 +166,22 @@ def generate_source() -> str:
         + _unpack(d["applied"], "applied") + _unpack(d["params"], "p")
         + _body(list(f), (5,))
     )
-    return head + mass + forcing
+    mass_into = (
+        "\n\ndef mass_matrix_into(q, th, p, out):\n"
+        '    """mass_matrix() written into the (5, 5) float array ``out``; q, p: float arrays.\n\n'
+        "    Array-only (indexed reads and writes), so numba compiles it unchanged\n"
+        '    (kneesim.dynamics.compiled)."""\n'
+        + _index(d["q"], "q") + _index(d["params"], "p") + _body(list(M), (5, 5), into=True)
+    )
+    forcing_into = (
+        "\n\ndef forcing_into(q, u, th, thd, thdd, loads, applied, p, out):\n"
+        '    """forcing() written into the (5,) float array ``out``; all inputs float arrays\n'
+        '    (applied: [f_ax, f_ap, t_ie]). Array-only, numba-compilable."""\n'
+        + _index(d["q"], "q") + _index(d["u"], "u") + _index(d["loads"], "loads")
+        + _index(d["applied"], "applied") + _index(d["params"], "p")
+        + _body(list(f), (5,), into=True)
+    )
+    return head + mass + forcing + mass_into + forcing_into
 
 
 def main() -> None:

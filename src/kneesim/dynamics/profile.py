@@ -163,6 +163,13 @@ class LoadProfile:
         i = min(bisect.bisect_right(self._knots, p) - 1, len(self._knots) - 2)
         return i, p - self._knots[i]
 
+    def spline_coefficients(self) -> tuple[np.ndarray, np.ndarray]:
+        """The periodic cubic spline as arrays, for compiled evaluation
+        (kneesim.dynamics.compiled): knots ``(k + 1,)`` in % of the cycle (0 ... 100) and
+        coefficients ``(k, 4, 4)`` [interval, channel (CHANNELS order), power 3 ... 0] so that
+        channel ``c`` on interval ``i`` is ``sum_j coef[i, c, j] * (p - knots[i]) ** (3 - j)``."""
+        return np.array(self._knots), np.array(self._coef)
+
     def with_period(self, period_s: float) -> "LoadProfile":
         """The same curves over a cycle of ``period_s`` s."""
         return LoadProfile(

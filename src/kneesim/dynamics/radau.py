@@ -349,7 +349,10 @@ def integrate_core(f, data, rw, cw, iw, t_stop, t_bound, rtol, atol, max_step, f
             scal[i] = atol[i] + rtol * abs(y[i])
 
         if iw[I_NEED_JAC] == 1:  # forward differences at (t, y), f0 = f(t, y)
-            for j in range(n):
+            # last column first: a right-hand side that caches work on the leading components
+            # (the simulator's contact loads depend on q = y[:5] only) then reuses f0's cache
+            # for the trailing columns before the leading ones perturb it
+            for j in range(n - 1, -1, -1):
                 for i in range(n):
                     ytmp[i] = y[i]
                 delta = max(fd_min[j], math.sqrt(EPS) * abs(y[j]))

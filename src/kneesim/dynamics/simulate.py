@@ -1,13 +1,27 @@
 """Forward dynamic simulation of the Stanmore knee simulator with any contact model.
 
 One job: integrate the five free machine coordinates (tibial AP, ML, IE; femoral SI, VV) under a
-load profile, with flexion prescribed, from static equilibrium at t = 0, with a stiff scipy
+load profile, with flexion prescribed, from static equilibrium at t = 0, with a stiff
 integrator, and return a :class:`kneesim.dynamics.result.SimulationResult` sampled on an even
 time grid. Model, parameters and the solver choice: docs/dynamics.md.
 
-The integrator's ``OdeSolver`` classes are stepped by hand (rather than through ``solve_ivp``)
-so that every accepted step can be checked for divergence and shown on the progress bar, and
-a diverged run still returns the samples computed so far.
+Default solver ``"radau5"``: the compiled Radau IIA integrator (kneesim.dynamics.radau) with the
+compiled right-hand side (kneesim.dynamics.compiled), for every contact model. A
+*compiled-capable* contact model (``kneesim.dynamics.compiled.compiled_contact`` returns its
+numba evaluator: a ``compiled_contact()`` method, or the Kriging surrogate accepted by
+``kneesim.surrogate.compiled.pack_surrogate``) runs entirely compiled; any other model (EF) is
+called back from the compiled integrator for its loads only. The run is split into a few
+chunks (``_CHUNKS_PER_CYCLE``) between which Python updates the progress bar and checks the
+output samples for divergence.
+
+scipy's ``"Radau"``, ``"BDF"`` and ``"LSODA"`` remain available: their ``OdeSolver`` classes are
+stepped by hand (rather than through ``solve_ivp``) so that every accepted step can be checked
+for divergence and shown on the progress bar, and a diverged run still returns the samples
+computed so far.
+
+CPU time: ``cpu_s`` covers the integration and the output recording only - after the static
+equilibrium (``settings["equilibrium_cpu_s"]``) and after one-time JIT compilation / numba
+cache loading (``settings["setup_cpu_s"]``), for every solver alike.
 
 Jacobian: the contact model is the only expensive part of the right-hand side (~1 ms for EF),
 and the contact loads depend on the coordinates only (never on the speeds). The default
@@ -26,11 +40,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import integrate, optimize
 
-from kneesim.dynamics import equations
+from kneesim.dynamics import equations, radau
 from kneesim.dynamics.machine import MachineParameters, relative_pose
 from kneesim.dynamics.result import SimulationResult
 
 SOLVERS = {"BDF": integrate.BDF, "Radau": integrate.Radau, "LSODA": integrate.LSODA}
+ALL_SOLVERS = ("radau5", *SOLVERS)
+_CHUNKS_PER_CYCLE = 10  # radau5: Python checks (progress, divergence) between chunks
 JACOBIANS = ("contact", "fd")
 # Scale of the state for tolerances and finite differences: [a, m mm, psi rad, s mm, phi rad].
 _Q_SCALE = np.array([1.0, 1.0, 0.02, 1.0, 0.02])
@@ -267,13 +283,111 @@ def _format_state(t, y, pose) -> str:
     )
 
 
+class _Radau5Run:
+    """One radau5 run: packed data, right-hand side (compiled or Python callback), integrator
+    state. Construction does all one-time work (packing, cfunc build / JIT or numba-cache load,
+    a zero-length warm-up integration); :meth:`run` integrates in chunks."""
+
+    def __init__(self, model, profile, machine, restraint, y0, t_end, rtol, atol, max_step,
+                 limits, jac_theta):
+        from kneesim.dynamics import compiled
+
+        self.profile_packing = "spline"
+        if not hasattr(profile, "spline_coefficients"):
+            profile = _resampled(profile)
+            self.profile_packing = "resampled: periodic cubic spline through 401 samples per cycle"
+        cc = compiled.compiled_contact(model)
+        self.compiled = cc is not None
+        self.data = compiled.pack_run(profile, machine, restraint, None if cc is None else cc[1])
+        if cc is not None:
+            self.rhs = compiled.make_compiled_rhs(cc[0])
+            self._py = None
+        else:
+            self._py = compiled.python_contact_rhs(model, self.data)
+            self.rhs = self._py.callback
+        lim_t, lim_r = limits.max_translation_mm, math.radians(limits.max_rotation_deg)
+        self.ybound = np.r_[lim_t, lim_t, lim_r, lim_t, lim_r, np.full(5, np.inf)]
+        self.fd_min = np.r_[_FD_STEP, _FD_STEP]
+        self.args = (float(t_end), float(rtol), np.asarray(atol, float), float(max_step))
+        self.jac_theta = float(jac_theta)
+        self.y0 = np.asarray(y0, float)
+        # warm-up: compiles (or loads from numba's cache) this right-hand side's integrator
+        warm = radau.new_state(0.0, self.y0)
+        radau.integrate(self.rhs, self.data, warm, 0.0, self.args[0], self.args[1], self.args[2],
+                        self.args[3], self.fd_min, self.ybound, jac_theta=self.jac_theta)
+        compiled.reset_counts(self.data)
+        if self._py is not None:
+            self._py.error = None
+        self.state = radau.new_state(0.0, self.y0)
+        self.status = radau.RUNNING
+        self._compiled = compiled
+
+    def counts(self) -> dict:
+        return self._compiled.counts(self.data)
+
+    def contact_evaluations(self) -> int:
+        return self.counts()["contact_evaluations"]
+
+    def run(self, t_out, record, bar, n_chunks):
+        """Integrate to the end in ``n_chunks`` chunks, calling ``record(t, y)`` for every
+        output sample after t = 0 as it is computed; raises _Diverged on failure."""
+        t_end, rtol, atol, max_step = self.args
+        y_out = np.zeros((t_out.size, 10))
+        st = self.state
+        k_rec = 1  # t_out[0] = 0 is recorded by the caller
+        st.iwork[radau.I_NOUT] = 1
+        for k in range(1, n_chunks + 1):
+            t_prev = st.t
+            t_stop = t_end if k == n_chunks else t_end * k / n_chunks
+            self.status = radau.integrate(self.rhs, self.data, st, t_stop, t_end, rtol, atol,
+                                          max_step, self.fd_min, self.ybound, t_out, y_out,
+                                          self.jac_theta)
+            n_out = int(st.iwork[radau.I_NOUT])
+            for i in range(k_rec, n_out):
+                record(t_out[i], y_out[i])
+            k_rec = n_out
+            bar.update(st.t - t_prev)
+            if self._py is not None and self._py.error is not None:
+                raise _Diverged(f"{self._py.error} (at t={st.t:.6g} s)")
+            if self.status < 0:
+                y = st.y
+                pose = relative_pose(y[:5], math.radians(self._flexion_deg(st.t)))
+                if self.status == radau.OUT_OF_BOUNDS:
+                    raise _Diverged(
+                        f"the machine ran away (beyond {self.ybound[0]} mm / "
+                        f"{math.degrees(self.ybound[2]):.6g} deg) at {_format_state(st.t, y, pose)}")
+                raise _Diverged(f"the integrator failed ({radau.STATUS_TEXT[self.status]}) at "
+                                f"{_format_state(st.t, y, pose)}")
+            if self.status == radau.FINISHED:
+                break
+        if k_rec < t_out.size:  # cannot happen unless the integrator stopped early
+            raise _Diverged(f"the integrator stopped at t={st.t:.6g} s before the last sample")
+
+    def _flexion_deg(self, t):
+        out = np.empty(6)
+        self._compiled.profile_inputs(t, self.data, out)
+        return math.degrees(out[0])
+
+
+def _resampled(profile):
+    """A LoadProfile through 401 samples per cycle of a profile that only offers ``at`` and
+    ``flexion`` (exact for constant or cubic-spline-like inputs)."""
+    from kneesim.dynamics.profile import LoadProfile
+
+    pct = np.linspace(0.0, 100.0, 401)
+    t = pct / 100.0 * float(profile.period_s)
+    cols = [np.array([float(profile.at(ti)[k]) for ti in t]) for k in range(4)]
+    return LoadProfile(pct, *cols, name=getattr(profile, "name", type(profile).__name__),
+                       source="resampled by kneesim.dynamics.simulate", period_s=float(profile.period_s))
+
+
 def simulate(
     contact_model,
     profile=None,
     machine: MachineParameters = MachineParameters(),
     restraint=None,
     cycles: int = 1,
-    solver: str = "Radau",
+    solver: str = "radau5",
     rtol: float = 1e-4,
     atol=None,
     samples_per_cycle: int = 201,
@@ -282,6 +396,7 @@ def simulate(
     max_step_s: float | None = None,
     limits: DivergenceLimits = DivergenceLimits(),
     initial_state=None,
+    jac_theta: float = 0.1,
 ) -> SimulationResult:
     """Simulate ``cycles`` cycles of ``profile`` on the simulator with ``contact_model``.
 
@@ -290,10 +405,14 @@ def simulate(
         ``flexion`` and ``period_s``); None = the built-in ISO 14243-1-like approximation.
     machine: :class:`MachineParameters`. restraint: a
         :class:`kneesim.dynamics.restraints.Restraint`; None = ISO 14243-1:2009 CR preset.
-    solver: ``"Radau"`` (default: fewest contact evaluations and CPU in
-        benchmarks/bench_ef_simulation.py), ``"BDF"`` or ``"LSODA"``. rtol (-), atol (scalar or (10,) in state units; None = :func:`default_atol`).
+    solver: ``"radau5"`` (default: the compiled Radau IIA, fastest in
+        benchmarks/bench_ef_simulation.py), or scipy's ``"Radau"``, ``"BDF"``, ``"LSODA"``.
+        rtol (-), atol (scalar or (10,) in state units; None = :func:`default_atol`).
     samples_per_cycle: output rows per cycle including both ends (>= 101); the grid is even.
-    jacobian: ``"contact"`` (5 contact evaluations per Jacobian) or ``"fd"`` (scipy's, 10).
+    jacobian: scipy solvers: ``"contact"`` (5 contact evaluations per Jacobian) or ``"fd"``
+        (scipy's, 10). radau5 always differences the full right-hand side, whose load cache
+        makes that 5 contact evaluations too (settings["jacobian"] = "fd-cached").
+    jac_theta: radau5 only: keep the Jacobian while Newton contracts faster than this.
     max_step_s: largest integrator step (s); None = period / 50.
     limits: :class:`DivergenceLimits`.
     initial_state: None = static equilibrium at t = 0; else (10,) ``[a mm, m mm, psi rad,
@@ -312,8 +431,8 @@ def simulate(
         from kneesim.dynamics.restraints import ISO_14243_1_2009_CR
 
         restraint = ISO_14243_1_2009_CR
-    if solver not in SOLVERS:
-        raise SimulationError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    if solver not in ALL_SOLVERS:
+        raise SimulationError(f"solver must be one of {', '.join(ALL_SOLVERS)}, got {solver!r}")
     if jacobian not in JACOBIANS:
         raise SimulationError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {jacobian!r}")
     if not (isinstance(cycles, int) and cycles >= 1):
@@ -338,6 +457,7 @@ def simulate(
         if y0.shape != (10,) or not np.all(np.isfinite(y0)):
             raise SimulationError(f"initial_state must be 10 finite numbers, got {initial_state!r}")
     equilibrium_q = y0[:5].copy()
+    equilibrium_cpu_s = time.process_time() - cpu0
 
     settings = {
         "solver": solver, "rtol": rtol, "atol": atol.tolist(), "jacobian": jacobian,
@@ -350,9 +470,22 @@ def simulate(
         "start": "static equilibrium at t=0" if initial_state is None else "given initial_state",
         "gravity_note": "gravity_mm_s2 = 0 means the femoral assembly's weight is servo-compensated",
     }
-    jac = system.jacobian if jacobian == "contact" else None
-    ode = SOLVERS[solver](system.rhs, 0.0, y0, t_end, rtol=rtol, atol=atol, jac=jac,
-                          max_step=max_step)
+    if solver == "radau5":
+        settings["jacobian"] = "fd-cached"
+        settings["jac_theta"] = jac_theta
+        setup_cpu0 = time.process_time()
+        run = _Radau5Run(contact_model, profile, machine, restraint, y0, t_end, rtol, atol,
+                         max_step, limits, jac_theta)
+        settings["setup_cpu_s"] = time.process_time() - setup_cpu0
+        settings["profile_packing"] = run.profile_packing
+        settings["contact_path"] = "compiled" if run.compiled else "python-callback"
+    else:
+        settings["setup_cpu_s"] = 0.0
+        jac = system.jacobian if jacobian == "contact" else None
+        ode = SOLVERS[solver](system.rhs, 0.0, y0, t_end, rtol=rtol, atol=atol, jac=jac,
+                              max_step=max_step)
+    settings["equilibrium_cpu_s"] = equilibrium_cpu_s
+    cpu0 = time.process_time()
 
     poses, loads_out, applied_out, times = [], [], [], []
     status, message = "ok", ""
@@ -398,6 +531,9 @@ def simulate(
         try:
             record(0.0, y0)
             k_next = 1
+            if solver == "radau5":
+                run.run(t_out, record, bar, cycles * _CHUNKS_PER_CYCLE)
+                k_next = t_out.size
             while k_next < t_out.size:
                 t_prev = ode.t
                 msg = ode.step()
@@ -428,9 +564,23 @@ def simulate(
         except _Diverged as exc:
             status, message = "diverged", f"simulation diverged: {exc}"
     cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
+    if solver == "radau5":
+        c = run.state.counters()
+        n_steps = c["n_steps"]
+        counter.counts["jacobian"] = 5 * c["njev"]  # q columns; the u columns hit the load cache
+        counter.counts["rhs"] = run.contact_evaluations() - counter.counts["jacobian"]
+        settings.update({"n_rhs_calls": c["nfev"], "n_jacobians": c["njev"], "n_lu": c["nlu"],
+                         "n_rejected": c["n_rejected"], "n_newton": c["n_newton"],
+                         "integrator_status": radau.STATUS_TEXT.get(run.status, str(run.status))})
+        if run.compiled:
+            box = run.counts()
+            settings["surrogate_queries"] = box["contact_evaluations"]
+            settings["surrogate_out_of_box"] = box["out_of_box"]
+    else:
+        settings.update({"n_rhs_calls": int(ode.nfev), "n_jacobians": int(ode.njev),
+                         "n_lu": int(getattr(ode, "nlu", 0))})
     settings.update({
-        "n_steps": n_steps, "n_rhs_calls": int(ode.nfev), "n_jacobians": int(ode.njev),
-        "n_lu": int(getattr(ode, "nlu", 0)),
+        "n_steps": n_steps,
         "contact_evaluations": dict(counter.counts),
         "equilibrium_machine_q": equilibrium_q.tolist(),
     })

@@ -1,0 +1,339 @@
+"""The simulator's right-hand side compiled with numba, for the compiled integrator (radau.py).
+
+One job: evaluate ``dy/dt`` of the Stanmore simulator (y = [q (5), u (5)], units of machine.py)
+without the Python interpreter: load profile (periodic cubic spline), restraint springs,
+machine coordinates -> relative pose, equations of motion (the array form of
+``generated/eom.py``, compiled unchanged) and the 5x5 solve. Everything a run needs is packed
+into ONE flat float64 array (:func:`pack_run`) that the integrator passes as the ``data``
+pointer of :data:`kneesim.dynamics.radau.RHS_SIG`.
+
+Two right-hand sides share :func:`accelerations_core` (the only copy of the dynamics):
+
+- :func:`compiled_rhs` (a numba ``cfunc``) for contact models with a compiled evaluator, e.g. the
+  Kriging surrogate via ``kneesim.surrogate.compiled.surrogate_loads_packed(pose (6,), data (k,),
+  out (6,)) -> bool`` (True = query inside the training box): the whole step is compiled;
+- :func:`python_contact_rhs` (a ``ctypes`` callback) for Python contact models (EF): the compiled
+  parts run through numba dispatch and only ``model.loads(pose)`` is Python.
+
+Contact loads depend on (t, q) only, so both cache the last pose's loads in the data array:
+the velocity columns of the finite-difference Jacobian then cost no contact evaluation.
+
+Layout of the data array (float64; offsets are stored in the header, read them, never assume):
+
+======================  =====================================================================
+slot / block            content
+======================  =====================================================================
+``H_LEN``               total length
+``H_VERSION``           layout version (:data:`LAYOUT_VERSION`)
+``H_PARAMS``            offset of the 20 machine parameters (``MachineParameters.vector()``)
+``H_RESTRAINT``         offset of [ap_anterior N/mm, ap_posterior N/mm, ap_band mm,
+                        ie N·mm/deg, ie_band deg]
+``H_PROFILE``           offset of [period s, n_knots k+1, knots (k+1) %, coef (k*4*4)]
+                        (``LoadProfile.spline_coefficients()``)
+``H_CONTACT``           offset of the contact model's own packed array
+``H_CONTACT_LEN``       its length
+``H_CACHE``             offset of [valid flag, t, pose (6), loads (6)]
+``H_COUNT``             offset of [contact evaluations, out-of-box queries, failed queries]
+======================  =====================================================================
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import math
+
+import numpy as np
+from numba import carray, cfunc, njit
+
+from kneesim.dynamics.generated import eom
+from kneesim.dynamics.radau import RHS_SIG, lu_factor, lu_solve
+
+LAYOUT_VERSION = 1.0
+(H_LEN, H_VERSION, H_PARAMS, H_RESTRAINT, H_PROFILE, H_CONTACT, H_CONTACT_LEN, H_CACHE,
+ H_COUNT) = range(9)
+HEADER = 16
+N_STATE = 10
+C_EVALS, C_OUT_OF_BOX, C_FAILED = range(3)
+
+_mass_matrix_into = njit(cache=True)(eom.mass_matrix_into)
+_forcing_into = njit(cache=True)(eom.forcing_into)
+
+
+def pack_run(profile, machine, restraint, contact_data=None) -> np.ndarray:
+    """The flat data array (layout in the module docstring) for one run.
+
+    profile: a ``LoadProfile`` (anything with ``spline_coefficients()`` and ``period_s``);
+    machine: ``MachineParameters``; restraint: ``Restraint``; contact_data: the compiled contact
+    model's packed float64 array (None = empty)."""
+    knots, coef = profile.spline_coefficients()
+    knots = np.asarray(knots, dtype=float)
+    coef = np.asarray(coef, dtype=float)
+    if coef.shape != (knots.size - 1, 4, 4):
+        raise ValueError(f"profile spline coefficients have shape {coef.shape}, expected "
+                         f"{(knots.size - 1, 4, 4)} for {knots.size} knots")
+    params = np.asarray(machine.vector(), dtype=float)
+    rest = np.array([restraint.ap_anterior_N_per_mm, restraint.ap_posterior_N_per_mm,
+                     restraint.ap_dead_band_mm, restraint.ie_Nmm_per_deg, restraint.ie_dead_band_deg],
+                    dtype=float)
+    prof = np.concatenate([[float(profile.period_s), float(knots.size)], knots, coef.ravel()])
+    contact = np.zeros(0) if contact_data is None else np.asarray(contact_data, dtype=np.float64).ravel()
+    blocks = [params, rest, prof, contact, np.zeros(14), np.zeros(3)]
+    header = np.zeros(HEADER)
+    offsets, pos = [], HEADER
+    for b in blocks:
+        offsets.append(pos)
+        pos += b.size
+    header[H_LEN], header[H_VERSION] = pos, LAYOUT_VERSION
+    header[H_PARAMS], header[H_RESTRAINT], header[H_PROFILE] = offsets[:3]
+    header[H_CONTACT], header[H_CONTACT_LEN] = offsets[3], contact.size
+    header[H_CACHE], header[H_COUNT] = offsets[4], offsets[5]
+    return np.concatenate([header, *blocks])
+
+
+def counts(data: np.ndarray) -> dict:
+    """Counters of a packed run: ``contact_evaluations``, ``out_of_box`` and ``failed`` queries."""
+    o = int(data[H_COUNT])
+    return {"contact_evaluations": int(data[o + C_EVALS]), "out_of_box": int(data[o + C_OUT_OF_BOX]),
+            "failed": int(data[o + C_FAILED])}
+
+
+def reset_counts(data: np.ndarray) -> None:
+    """Zero the counters and invalidate the load cache (in place)."""
+    data[int(data[H_COUNT]):int(data[H_COUNT]) + 3] = 0.0
+    data[int(data[H_CACHE])] = 0.0
+
+
+@njit(cache=True)
+def profile_inputs(t, data, out):
+    """Profile at ``t`` s into ``out`` (6,): flexion (rad, rad/s, rad/s^2), axial N, AP N,
+    IE N·mm - the same piecewise cubics as ``LoadProfile.at`` / ``flexion``."""
+    o = int(data[H_PROFILE])
+    period = data[o]
+    nk = int(data[o + 1])
+    knots = data[o + 2:o + 2 + nk]
+    coef = data[o + 2 + nk:o + 2 + nk + (nk - 1) * 16].reshape((nk - 1, 4, 4))
+    p = (t / period) % 1.0 * 100.0
+    i = min(np.searchsorted(knots, p, side="right") - 1, nk - 2)
+    d = p - knots[i]
+    rate = 100.0 / period
+    c0, c1, c2, c3 = coef[i, 0, 0], coef[i, 0, 1], coef[i, 0, 2], coef[i, 0, 3]
+    deg2rad = math.pi / 180.0
+    out[0] = (((c0 * d + c1) * d + c2) * d + c3) * deg2rad
+    out[1] = ((3.0 * c0 * d + 2.0 * c1) * d + c2) * rate * deg2rad
+    out[2] = (6.0 * c0 * d + 2.0 * c1) * rate * rate * deg2rad
+    for k in range(1, 4):
+        a0, a1, a2, a3 = coef[i, k, 0], coef[i, k, 1], coef[i, k, 2], coef[i, k, 3]
+        out[2 + k] = ((a0 * d + a1) * d + a2) * d + a3
+    out[5] *= 1e3  # N·m -> N·mm
+
+
+@njit(cache=True)
+def restraint_loads(q, data):
+    """(AP force N, IE torque N·mm) of the restraint springs at machine coordinates q."""
+    o = int(data[H_RESTRAINT])
+    x = q[0]
+    k = data[o] if x > 0.0 else data[o + 1]
+    f_ap = -k * math.copysign(max(abs(x) - data[o + 2], 0.0), x)
+    a = q[2] * 180.0 / math.pi
+    t_ie = -data[o + 3] * math.copysign(max(abs(a) - data[o + 4], 0.0), a)
+    return f_ap, t_ie
+
+
+@njit(cache=True)
+def relative_pose_into(q, theta, pose):
+    """``machine.relative_pose`` into ``pose`` (6,) [mm, deg]."""
+    a, m, psi, s, phi = q[0], q[1], q[2], q[3], q[4]
+    c, sn = math.cos(psi), math.sin(psi)
+    pose[0] = -c * a + sn * m
+    pose[1] = s
+    pose[2] = -sn * a - c * m
+    pose[3] = phi * 180.0 / math.pi
+    pose[4] = -psi * 180.0 / math.pi
+    pose[5] = theta * 180.0 / math.pi
+
+
+@njit(cache=True)
+def contact_pose(t, y, data, pose):
+    """Relative pose (6,) of state ``y`` at ``t`` into ``pose``; True when it differs from the
+    cached pose (the caller must then evaluate the contact and :func:`store_loads`)."""
+    inp = np.empty(6)
+    profile_inputs(t, data, inp)
+    relative_pose_into(y, inp[0], pose)
+    o = int(data[H_CACHE])
+    if data[o] == 0.0:
+        return True
+    for k in range(6):
+        if pose[k] != data[o + 2 + k]:
+            return True
+    return False
+
+
+@njit(cache=True)
+def store_loads(data, t, pose, loads):
+    """Put ``loads`` (6,) of ``pose`` in the cache and count one contact evaluation."""
+    o = int(data[H_CACHE])
+    data[o] = 1.0
+    data[o + 1] = t
+    for k in range(6):
+        data[o + 2 + k] = pose[k]
+        data[o + 8 + k] = loads[k]
+    data[int(data[H_COUNT]) + C_EVALS] += 1.0
+
+
+@njit(cache=True)
+def cached_loads(data):
+    """View (6,) of the cached contact loads (N, N·mm)."""
+    o = int(data[H_CACHE]) + 8
+    return data[o:o + 6]
+
+
+@njit(cache=True)
+def accelerations_core(t, y, loads, data, dy):
+    """``dy/dt`` (10,) of the simulator at ``t`` s, state ``y`` (10,), contact ``loads`` (6,),
+    into ``dy``: [u, M^-1 f] with the profile, restraints and machine parameters of ``data``."""
+    inp = np.empty(6)
+    profile_inputs(t, data, inp)
+    q = y[:5]
+    u = y[5:]
+    f_ap, t_ie = restraint_loads(q, data)
+    applied = np.empty(3)
+    applied[0] = inp[3]
+    applied[1] = inp[4] + f_ap
+    applied[2] = inp[5] + t_ie
+    o = int(data[H_PARAMS])
+    p = data[o:o + 20]
+    M = np.empty((5, 5))
+    f = np.empty(5)
+    _mass_matrix_into(q, inp[0], p, M)
+    _forcing_into(q, u, inp[0], inp[1], inp[2], loads, applied, p, f)
+    piv = np.empty(5, dtype=np.int64)
+    lu_factor(M, piv)  # M is symmetric positive definite: never singular
+    lu_solve(M, piv, f)
+    for k in range(5):
+        dy[k] = u[k]
+        dy[5 + k] = f[k]
+
+
+@functools.lru_cache(maxsize=None)
+def make_compiled_rhs(contact_loads):
+    """A ``cfunc`` right-hand side (:data:`RHS_SIG`) whose contact loads come from the numba
+    function ``contact_loads(pose (6,), contact_data (k,), out (6,)) -> bool`` (False = the query
+    was outside the model's box; counted in ``H_COUNT``). Non-finite loads make ``dy`` NaN, which
+    the integrator reports as a failure. Memoised per ``contact_loads`` (a compile cache:
+    building the cfunc costs a numba-cache load, ~0.5 s, or a compilation)."""
+
+    @cfunc(RHS_SIG, cache=True)
+    def rhs(t, yp, dyp, dp):
+        n = int(carray(dp, (1,))[0])
+        data = carray(dp, (n,))
+        y = carray(yp, (N_STATE,))
+        dy = carray(dyp, (N_STATE,))
+        pose = np.empty(6)
+        loads = cached_loads(data)
+        if contact_pose(t, y, data, pose):
+            oc = int(data[H_CONTACT])
+            out = np.empty(6)
+            inside = contact_loads(pose, data[oc:oc + int(data[H_CONTACT_LEN])], out)
+            store_loads(data, t, pose, out)
+            if not inside:
+                data[int(data[H_COUNT]) + C_OUT_OF_BOX] += 1.0
+        accelerations_core(t, y, loads, data, dy)
+
+    return rhs
+
+
+@njit(cache=True)
+def linear_spring_loads_packed(pose, cdata, out):
+    """Stand-in compiled contact model: ``loads = f0 - K @ (pose - pose0)`` with ``cdata`` =
+    [K (36, row-major, N/mm, N/deg, N·mm/mm, N·mm/deg), pose0 (6), f0 (6), box half-widths (6)]:
+    True when ``|pose - pose0| <= box`` componentwise (inside)."""
+    inside = True
+    for i in range(6):
+        s = cdata[42 + i]
+        for j in range(6):
+            s -= cdata[6 * i + j] * (pose[j] - cdata[36 + j])
+        out[i] = s
+        if abs(pose[i] - cdata[36 + i]) > cdata[48 + i]:
+            inside = False
+    return inside
+
+
+def pack_linear_spring(K, pose0=None, f0=None, box=None) -> np.ndarray:
+    """Packed data for :func:`linear_spring_loads_packed` (K (6, 6), pose0, f0, box (6,))."""
+    K = np.asarray(K, dtype=float).reshape(6, 6)
+    z = np.zeros(6)
+    return np.concatenate([K.ravel(), z if pose0 is None else np.asarray(pose0, float),
+                           z if f0 is None else np.asarray(f0, float),
+                           np.full(6, np.inf) if box is None else np.asarray(box, float)])
+
+
+RHS_CFUNC_TYPE = ctypes.CFUNCTYPE(None, ctypes.c_double, ctypes.POINTER(ctypes.c_double),
+                                  ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double))
+
+
+class PythonContactRHS:
+    """A ``ctypes`` right-hand side for a Python contact model (``model.loads(pose) -> (6,)``).
+
+    ``callback`` is the :data:`RHS_CFUNC_TYPE` object to hand to the integrator; it evaluates
+    the contact only when the pose changed (cache in ``data``), then :func:`accelerations_core`.
+    Python exceptions cannot cross the C boundary: the first one is kept in ``error`` (and
+    ``dy`` set to NaN so the integrator stops); the caller re-raises or reports it.
+    """
+
+    def __init__(self, model, data: np.ndarray):
+        self.model = model
+        self.data = data
+        self.error: BaseException | None = None
+        self._y = np.zeros(N_STATE)
+        self._dy = np.zeros(N_STATE)
+        self._pose = np.zeros(6)
+        nbytes = 8 * N_STATE
+        y_addr, dy_addr = self._y.ctypes.data, self._dy.ctypes.data
+        memmove = ctypes.memmove
+        y_buf, dy_buf, pose_buf = self._y, self._dy, self._pose
+        nan = math.nan
+
+        def rhs(t, yp, dyp, dp):
+            memmove(y_addr, yp, nbytes)
+            try:
+                if self.error is None and contact_pose(t, y_buf, data, pose_buf):
+                    loads = np.asarray(model.loads(pose_buf.copy()), dtype=float)
+                    if loads.shape != (6,) or not np.all(np.isfinite(loads)):
+                        raise FloatingPointError(
+                            f"contact model returned loads {loads!r} at pose {np.round(pose_buf, 5)}")
+                    store_loads(data, t, pose_buf, loads)
+                if self.error is None:
+                    accelerations_core(t, y_buf, cached_loads(data), data, dy_buf)
+                else:
+                    dy_buf[:] = nan
+            except BaseException as exc:  # noqa: BLE001 - must not cross the C boundary
+                self.error = exc
+                dy_buf[:] = nan
+            memmove(dyp, dy_addr, nbytes)
+
+        self.callback = RHS_CFUNC_TYPE(rhs)
+
+
+def python_contact_rhs(model, data: np.ndarray) -> PythonContactRHS:
+    """:class:`PythonContactRHS` for ``model`` and the packed run ``data``."""
+    return PythonContactRHS(model, data)
+
+
+def compiled_contact(model):
+    """``(contact_loads njit function, packed contact data)`` if ``model`` can run compiled,
+    else None. Detection: the model has a ``compiled_contact()`` method returning that pair
+    (e.g. a linear-spring test model), or ``kneesim.surrogate.compiled.pack_surrogate`` accepts
+    it (the Kriging surrogate)."""
+    method = getattr(model, "compiled_contact", None)
+    if callable(method):
+        return method()
+    try:
+        from kneesim.surrogate import compiled as surrogate_compiled
+    except ImportError:
+        return None
+    try:
+        packed = surrogate_compiled.pack_surrogate(model)
+    except (TypeError, ValueError, AttributeError):
+        return None
+    return surrogate_compiled.surrogate_loads_packed, np.asarray(packed, dtype=np.float64)
