@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from kneesim.cli.main import main
+from kneesim.dynamics import compiled
 from kneesim.dynamics.machine import MachineParameters
 from kneesim.dynamics.profile import LoadProfile, builtin_profile
 from kneesim.dynamics.restraints import ISO_14243_1_2002, ISO_14243_1_2009_CR, NONE, Restraint
@@ -57,12 +58,16 @@ class SphereDish:
 
 @dataclass(frozen=True)
 class LinearSpring:
-    """Loads ``-K @ pose`` (N, N mm from mm, deg): a linear spring in place of contact."""
+    """Loads ``-K @ pose`` (N, N mm from mm, deg): a linear spring in place of contact.
+    Compiled-capable: radau5 runs it without Python (kneesim.dynamics.compiled)."""
 
     K: np.ndarray
 
     def loads(self, pose):
         return -self.K @ np.asarray(pose, dtype=float)
+
+    def compiled_contact(self):
+        return compiled.linear_spring_loads_packed, compiled.pack_linear_spring(self.K)
 
 
 @dataclass(frozen=True)
@@ -96,8 +101,9 @@ def _frequency_hz(t, x):
     return (tc.size - 1) / (tc[-1] - tc[0])
 
 
+@pytest.mark.parametrize("solver", ["radau5", "Radau"])
 @pytest.mark.parametrize("dof", ["si", "ap", "ie"])
-def test_free_vibration_matches_analytic_frequency(dof):
+def test_free_vibration_matches_analytic_frequency(dof, solver):
     mp = UNDAMPED
     k_si = 2000.0  # N/mm
     K = np.zeros((6, 6))
@@ -119,8 +125,10 @@ def test_free_vibration_matches_analytic_frequency(dof):
     f = omega / (2 * math.pi)
     period = 8.0 / f  # eight oscillations, sampled finely
     res = simulate(LinearSpring(K), profile=ConstantProfile(period_s=period), machine=mp, restraint=restraint,
-                   initial_state=y0, samples_per_cycle=1601, rtol=1e-9, atol=1e-10, progress=False)
+                   initial_state=y0, samples_per_cycle=1601, rtol=1e-9, atol=1e-10, progress=False,
+                   solver=solver)
     assert res.status == "ok", res.message
+    assert res.settings.get("contact_path", "compiled") == "compiled"
     x = res.pose[:, col]
     assert _frequency_hz(res.time_s, x) == pytest.approx(f, rel=2e-3)
     # undamped: the amplitude is kept
@@ -177,7 +185,7 @@ def _zero_ap_ie(profile: LoadProfile) -> LoadProfile:
     )
 
 
-@pytest.mark.parametrize("solver", ["BDF", "Radau", "LSODA"])
+@pytest.mark.parametrize("solver", ["radau5", "BDF", "Radau", "LSODA"])
 def test_symmetric_contact_without_ap_ie_stays_symmetric(solver):
     res = simulate(SphereDish(), profile=_zero_ap_ie(builtin_profile()), solver=solver, progress=False)
     assert res.status == "ok", res.message
@@ -190,7 +198,8 @@ def test_symmetric_contact_without_ap_ie_stays_symmetric(solver):
 
 def test_solvers_and_jacobians_agree():
     base = simulate(SphereDish(), progress=False, rtol=1e-7)
-    for solver, jac in (("BDF", "fd"), ("Radau", "contact"), ("LSODA", "contact")):
+    assert base.solver == "radau5" and base.settings["contact_path"] == "python-callback"
+    for solver, jac in (("BDF", "fd"), ("Radau", "contact"), ("LSODA", "contact"), ("radau5", "fd")):
         res = simulate(SphereDish(), solver=solver, jacobian=jac, progress=False)
         assert res.status == "ok"
         np.testing.assert_allclose(res.pose[:, :5], base.pose[:, :5], atol=0.02)  # mm, deg

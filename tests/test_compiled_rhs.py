@@ -1,0 +1,158 @@
+"""The compiled simulator right-hand side (kneesim.dynamics.compiled) against the Python one:
+profile, restraints, relative pose, whole dy/dt (compiled and Python-callback paths), load
+cache, out-of-box counting, and radau5 simulations against scipy's Radau."""
+
+from __future__ import annotations
+
+import ctypes
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from kneesim.dynamics import compiled, radau
+from kneesim.dynamics.machine import MachineParameters, relative_pose
+from kneesim.dynamics.profile import builtin_profile
+from kneesim.dynamics.restraints import ISO_14243_1_2002, ISO_14243_1_2009_CR
+from kneesim.dynamics.simulate import _Counter, _System, simulate
+
+# a coupled linear contact (N, N mm per mm, deg): SI stiff, the rest softer, some coupling
+K = np.diag([150.0, 2500.0, 120.0, 4e4, 3e3, 2e3])
+K[0, 1] = K[1, 0] = 30.0
+K[3, 2] = 800.0
+K[4, 0] = 400.0
+
+
+@dataclass(frozen=True)
+class PySpring:
+    """Python linear contact: loads = -K @ pose."""
+
+    K: np.ndarray
+
+    def loads(self, pose):
+        return -self.K @ np.asarray(pose, dtype=float)
+
+
+@dataclass(frozen=True)
+class CompiledSpring(PySpring):
+    """The same contact, compiled-capable (``compiled_contact``), with a box for out-of-box counts."""
+
+    box: tuple = (np.inf,) * 6
+
+    def compiled_contact(self):
+        return compiled.linear_spring_loads_packed, compiled.pack_linear_spring(self.K, box=self.box)
+
+
+def _ptr(a):
+    return a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+
+def _call(fn, t, y, data):
+    dy = np.zeros(10)
+    fn(t, _ptr(y), _ptr(dy), _ptr(data))
+    return dy
+
+
+def _random_states(rng, n):
+    for _ in range(n):
+        y = np.r_[rng.uniform(-6, 6, 2), rng.uniform(-0.2, 0.2), rng.uniform(-3, 3), rng.uniform(-0.1, 0.1),
+                  rng.uniform(-50, 50, 5) * np.array([1, 1, 0.05, 1, 0.05])]
+        yield rng.uniform(0.0, 3.0), y
+
+
+def test_profile_packing_equals_the_profile():
+    prof = builtin_profile(period_s=1.3)
+    data = compiled.pack_run(prof, MachineParameters(), ISO_14243_1_2009_CR)
+    out = np.empty(6)
+    for t in np.r_[np.linspace(0.0, 2.6, 263), 1.3 - 1e-12, 0.65]:
+        compiled.profile_inputs(t, data, out)
+        deg, rate, acc = prof.flexion(t)
+        _, f_ax, f_ap, t_ie = prof.at(t)
+        np.testing.assert_allclose(out, [math.radians(deg), math.radians(rate), math.radians(acc),
+                                         f_ax, f_ap, 1e3 * t_ie], rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("restraint", [ISO_14243_1_2009_CR, ISO_14243_1_2002])
+def test_restraints_and_pose_equal_the_python_ones(restraint):
+    data = compiled.pack_run(builtin_profile(), MachineParameters(), restraint)
+    pose = np.empty(6)
+    for x in np.linspace(-8.0, 8.0, 33):
+        q = np.array([x, 1.0, math.radians(x * 1.5), -0.5, 0.03])
+        f_ap, t_ie = compiled.restraint_loads(q, data)
+        assert f_ap == pytest.approx(restraint.ap_force_N(x), abs=1e-12)
+        assert t_ie == pytest.approx(restraint.ie_torque_Nmm(math.degrees(q[2])), abs=1e-9)
+        compiled.relative_pose_into(q, 0.4, pose)
+        np.testing.assert_allclose(pose, relative_pose(q, 0.4), atol=1e-12)
+
+
+@pytest.mark.parametrize("path", ["compiled", "python"])
+def test_rhs_equals_the_python_system(path):
+    prof, mp, rs = builtin_profile(), MachineParameters(gravity_mm_s2=9810.0), ISO_14243_1_2009_CR
+    model = CompiledSpring(K)
+    system = _System(_Counter(PySpring(K)), prof, mp, rs)
+    if path == "compiled":
+        data = compiled.pack_run(prof, mp, rs, model.compiled_contact()[1])
+        fn = ctypes.cast(compiled.make_compiled_rhs(compiled.linear_spring_loads_packed).address,
+                         compiled.RHS_CFUNC_TYPE)
+    else:
+        data = compiled.pack_run(prof, mp, rs)
+        rhs = compiled.python_contact_rhs(PySpring(K), data)
+        fn = rhs.callback
+    for t, y in _random_states(np.random.default_rng(1), 25):
+        ref = system.rhs(t, y)
+        dy = _call(fn, t, y, data)
+        np.testing.assert_allclose(dy, ref, rtol=1e-10, atol=1e-10 * np.max(np.abs(ref)))
+    assert compiled.counts(data)["contact_evaluations"] == 25
+
+
+def test_load_cache_skips_velocity_only_changes_and_counts_out_of_box():
+    prof, mp, rs = builtin_profile(), MachineParameters(), ISO_14243_1_2009_CR
+    model = CompiledSpring(K, box=(1.0,) * 6)
+    data = compiled.pack_run(prof, mp, rs, model.compiled_contact()[1])
+    fn = ctypes.cast(compiled.make_compiled_rhs(compiled.linear_spring_loads_packed).address,
+                     compiled.RHS_CFUNC_TYPE)
+    y = np.zeros(10)
+    _call(fn, 0.0, y, data)
+    y[5:] = 3.0  # speeds only: same pose, no new contact evaluation
+    _call(fn, 0.0, y, data)
+    assert compiled.counts(data) == {"contact_evaluations": 1, "out_of_box": 0, "failed": 0}
+    y[3] = -2.0  # yt = -2 mm: outside the 1 mm box
+    _call(fn, 0.0, y, data)
+    assert compiled.counts(data) == {"contact_evaluations": 2, "out_of_box": 1, "failed": 0}
+    compiled.reset_counts(data)
+    assert compiled.counts(data)["contact_evaluations"] == 0
+
+
+def test_python_contact_errors_are_kept_not_lost():
+    class Broken:
+        def loads(self, pose):
+            return np.full(6, np.nan)
+
+    data = compiled.pack_run(builtin_profile(), MachineParameters(), ISO_14243_1_2009_CR)
+    rhs = compiled.python_contact_rhs(Broken(), data)
+    dy = _call(rhs.callback, 0.1, np.zeros(10), data)
+    assert np.all(np.isnan(dy)) and "loads" in str(rhs.error)
+
+
+def _spring_case():
+    # AP and IE restraint plus a contact spring: a lively, smooth trajectory over the cycle
+    return CompiledSpring(K), PySpring(K)
+
+
+def test_radau5_compiled_equals_scipy_radau():
+    compiled_model, py_model = _spring_case()
+    ref = simulate(py_model, solver="Radau", rtol=1e-8, atol=1e-9, progress=False)
+    fast = simulate(compiled_model, solver="radau5", rtol=1e-8, atol=1e-9, progress=False)
+    assert fast.status == ref.status == "ok"
+    assert fast.settings["contact_path"] == "compiled"
+    # tolerance-level agreement (mm, deg; N, N mm)
+    np.testing.assert_allclose(fast.pose, ref.pose, atol=1e-5)
+    np.testing.assert_allclose(fast.loads, ref.loads, atol=1e-2 * 1e-3 * np.abs(ref.loads).max() + 1e-3)
+    assert fast.settings["surrogate_queries"] == fast.rhs_evaluations > 0
+    assert fast.settings["surrogate_out_of_box"] == 0
+    assert fast.settings["setup_cpu_s"] >= 0 and fast.cpu_s > 0
+    # the Python-callback path integrates the same equations
+    slow = simulate(py_model, solver="radau5", rtol=1e-8, atol=1e-9, progress=False)
+    assert slow.settings["contact_path"] == "python-callback"
+    np.testing.assert_allclose(slow.pose, fast.pose, atol=1e-9)
