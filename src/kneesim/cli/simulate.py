@@ -33,7 +33,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--restraint", default="iso2009", choices=("iso2009", "iso2002", "none"),
                    help="restraint springs (default iso2009: ISO 14243-1:2009 CR)")
     p.add_argument("--cycles", type=int, default=1, help="gait cycles to simulate (default 1)")
-    p.add_argument("--solver", choices=("BDF", "Radau", "LSODA"), default="Radau", help="stiff integrator (default Radau)")
+    p.add_argument("--solver", choices=("radau5", "BDF", "Radau", "LSODA"), default="radau5",
+                   help="stiff integrator (default radau5: compiled Radau IIA; others: scipy)")
     p.add_argument("--rtol", type=float, default=None, help="relative tolerance (default 1e-4)")
     p.add_argument("--samples-per-cycle", type=int, default=201, help="output rows per cycle (>= 101, default 201)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -320,6 +320,7 @@ class _Radau5Run:
             self._py.error = None
         self.state = radau.new_state(0.0, self.y0)
         self.status = radau.RUNNING
+        self.integrator_cpu_s = 0.0  # CPU inside radau.integrate (the rest of cpu_s: recording)
         self._compiled = compiled
 
     def counts(self) -> dict:
@@ -339,9 +340,11 @@ class _Radau5Run:
         for k in range(1, n_chunks + 1):
             t_prev = st.t
             t_stop = t_end if k == n_chunks else t_end * k / n_chunks
+            c0 = time.process_time()
             self.status = radau.integrate(self.rhs, self.data, st, t_stop, t_end, rtol, atol,
                                           max_step, self.fd_min, self.ybound, t_out, y_out,
                                           self.jac_theta)
+            self.integrator_cpu_s += time.process_time() - c0
             n_out = int(st.iwork[radau.I_NOUT])
             for i in range(k_rec, n_out):
                 record(t_out[i], y_out[i])
@@ -571,6 +574,7 @@ def simulate(
         counter.counts["rhs"] = run.contact_evaluations() - counter.counts["jacobian"]
         settings.update({"n_rhs_calls": c["nfev"], "n_jacobians": c["njev"], "n_lu": c["nlu"],
                          "n_rejected": c["n_rejected"], "n_newton": c["n_newton"],
+                         "integrator_cpu_s": run.integrator_cpu_s,
                          "integrator_status": radau.STATUS_TEXT.get(run.status, str(run.status))})
         if run.compiled:
             box = run.counts()
