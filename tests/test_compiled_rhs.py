@@ -156,3 +156,17 @@ def test_radau5_compiled_equals_scipy_radau():
     slow = simulate(py_model, solver="radau5", rtol=1e-8, atol=1e-9, progress=False)
     assert slow.settings["contact_path"] == "python-callback"
     np.testing.assert_allclose(slow.pose, fast.pose, atol=1e-9)
+
+
+def test_compiled_output_rows_equal_the_python_evaluation():
+    """Output rows of a compiled run are computed in compiled code: the same poses, loads and
+    applied inputs as evaluating the model and the profile in Python."""
+    compiled_model, py_model = _spring_case()
+    fast = simulate(compiled_model, progress=False)
+    np.testing.assert_allclose(fast.loads, np.array([py_model.loads(p) for p in fast.pose]), rtol=1e-12, atol=1e-9)
+    from kneesim.dynamics.profile import builtin_profile
+
+    prof = builtin_profile()
+    expect = np.array([prof.at(t)[1:] for t in fast.time_s])
+    np.testing.assert_allclose(fast.applied, expect, rtol=1e-10, atol=1e-9)
+    assert fast.settings["contact_evaluations"]["output"] == fast.time_s.size

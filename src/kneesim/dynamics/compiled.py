@@ -243,6 +243,31 @@ def make_compiled_rhs(contact_loads):
     return rhs
 
 
+@functools.lru_cache(maxsize=None)
+def make_compiled_recorder(contact_loads):
+    """An njit ``record_rows(t_out (n,), y_out (n, 10), i0, i1, data, poses (n, 6), loads (n, 6),
+    applied (n, 3))`` filling output rows ``i0:i1`` - relative pose (mm, deg), contact loads
+    (N, N·mm) and the profile's [axial N, AP N, IE N·m] - for a compiled contact model, so that
+    recording the output grid does not go through Python once per row (it cost ~40 µs a row,
+    a quarter of a surrogate simulation). Output rows are not counted as contact evaluations
+    of the integration."""
+
+    @njit
+    def record_rows(t_out, y_out, i0, i1, data, poses, loads, applied):
+        oc = int(data[H_CONTACT])
+        cdata = data[oc:oc + int(data[H_CONTACT_LEN])]
+        inp = np.empty(6)
+        for i in range(i0, i1):
+            profile_inputs(t_out[i], data, inp)
+            relative_pose_into(y_out[i], inp[0], poses[i])
+            contact_loads(poses[i], cdata, loads[i])
+            applied[i, 0] = inp[3]
+            applied[i, 1] = inp[4]
+            applied[i, 2] = inp[5] * 1e-3  # N·mm -> N·m, the profile's unit
+
+    return record_rows
+
+
 @njit(cache=True)
 def linear_spring_loads_packed(pose, cdata, out):
     """Stand-in compiled contact model: ``loads = f0 - K @ (pose - pose0)`` with ``cdata`` =

@@ -299,8 +299,10 @@ class _Radau5Run:
         cc = compiled.compiled_contact(model)
         self.compiled = cc is not None
         self.data = compiled.pack_run(profile, machine, restraint, None if cc is None else cc[1])
+        self._recorder = None
         if cc is not None:
             self.rhs = compiled.make_compiled_rhs(cc[0])
+            self._recorder = compiled.make_compiled_recorder(cc[0])
             self._py = None
         else:
             self._py = compiled.python_contact_rhs(model, self.data)
@@ -315,6 +317,9 @@ class _Radau5Run:
         warm = radau.new_state(0.0, self.y0)
         radau.integrate(self.rhs, self.data, warm, 0.0, self.args[0], self.args[1], self.args[2],
                         self.args[3], self.fd_min, self.ybound, jac_theta=self.jac_theta)
+        if self._recorder is not None:  # compile the recorder now too (set-up, not run time)
+            z1, z6, z3 = np.zeros(1), np.zeros((1, 6)), np.zeros((1, 3))
+            self._recorder(z1, self.y0[None, :], 0, 1, self.data, z6, z6.copy(), z3)
         compiled.reset_counts(self.data)
         if self._py is not None:
             self._py.error = None
@@ -331,9 +336,13 @@ class _Radau5Run:
 
     def run(self, t_out, record, bar, n_chunks):
         """Integrate to the end in ``n_chunks`` chunks, calling ``record(t, y)`` for every
-        output sample after t = 0 as it is computed; raises _Diverged on failure."""
+        output sample after t = 0 as it is computed (for a compiled contact model with the row's
+        pose, loads and applied inputs computed in compiled code per chunk:
+        ``record(t, y, (pose, loads, applied))``); raises _Diverged on failure."""
         t_end, rtol, atol, max_step = self.args
         y_out = np.zeros((t_out.size, 10))
+        if self._recorder is not None:
+            rows = (np.zeros((t_out.size, 6)), np.zeros((t_out.size, 6)), np.zeros((t_out.size, 3)))
         st = self.state
         k_rec = 1  # t_out[0] = 0 is recorded by the caller
         st.iwork[radau.I_NOUT] = 1
@@ -346,8 +355,13 @@ class _Radau5Run:
                                           self.jac_theta)
             self.integrator_cpu_s += time.process_time() - c0
             n_out = int(st.iwork[radau.I_NOUT])
-            for i in range(k_rec, n_out):
-                record(t_out[i], y_out[i])
+            if self._recorder is not None:
+                self._recorder(t_out, y_out, k_rec, n_out, self.data, *rows)
+                for i in range(k_rec, n_out):
+                    record(t_out[i], y_out[i], (rows[0][i], rows[1][i], rows[2][i]))
+            else:
+                for i in range(k_rec, n_out):
+                    record(t_out[i], y_out[i])
             k_rec = n_out
             bar.update(st.t - t_prev)
             if self._py is not None and self._py.error is not None:
@@ -495,8 +509,29 @@ def simulate(
     no_contact_since = None
     k_next = 0
 
-    def record(t, y):
+    def record(t, y, computed=None):
+        """Append output row t; ``computed`` = (pose, loads, applied) already evaluated."""
         nonlocal no_contact_since
+        if computed is not None:
+            pose, L, (f_ax, f_ap, t_ie) = computed
+            counter.counts["output"] += 1
+        else:
+            pose, L, (f_ax, f_ap, t_ie) = evaluate_row(t, y)
+        if not np.any(L) and f_ax > 0:
+            no_contact_since = t if no_contact_since is None else no_contact_since
+            if t - no_contact_since > limits.no_contact_s:
+                raise _Diverged(
+                    f"the femur left the insert: no contact for {t - no_contact_since:.3g} s "
+                    f"under a compressive axial load of {f_ax:.6g} N at {_format_state(t, y, pose)}"
+                )
+        else:
+            no_contact_since = None
+        times.append(t)
+        poses.append(pose)
+        loads_out.append(L)
+        applied_out.append((f_ax, f_ap, t_ie))
+
+    def evaluate_row(t, y):
         fl = system.flexion(t)
         pose = relative_pose(y[:5], fl[0])
         if hasattr(contact_model, "evaluate") and hasattr(contact_model, "params"):
@@ -512,19 +547,7 @@ def simulate(
         else:
             L = counter.loads(pose, "output")
         _, f_ax, f_ap, t_ie = profile.at(t)
-        if not np.any(L) and f_ax > 0:
-            no_contact_since = t if no_contact_since is None else no_contact_since
-            if t - no_contact_since > limits.no_contact_s:
-                raise _Diverged(
-                    f"the femur left the insert: no contact for {t - no_contact_since:.3g} s "
-                    f"under a compressive axial load of {f_ax:.6g} N at {_format_state(t, y, pose)}"
-                )
-        else:
-            no_contact_since = None
-        times.append(t)
-        poses.append(pose)
-        loads_out.append(L)
-        applied_out.append((f_ax, f_ap, t_ie))
+        return pose, L, (f_ax, f_ap, t_ie)
 
     from tqdm import tqdm
 
