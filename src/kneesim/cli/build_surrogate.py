@@ -93,7 +93,7 @@ def run(args) -> int:
     try:
         from kneesim.dynamics.output import read_trajectory_csv
 
-        baseline = read_trajectory_csv(traj)
+        baseline = read_trajectory_csv(traj, summary_path)
         settings = BuildSettings(n_candidates=args.candidates, n_initial=args.initial, margin=args.margin,
                                  seed=args.seed, workers=args.workers)
         with make_executor(args.workers, args.scheduler) as executor:

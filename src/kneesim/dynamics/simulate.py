@@ -184,12 +184,30 @@ class _System:
         return f / _RESIDUAL_SCALE
 
 
-def static_equilibrium(system: _System, t0: float = 0.0, search_mm: float = 20.0,
-                       step_mm: float = 0.25) -> np.ndarray:
-    """Machine coordinates q (5,) [mm, mm, rad, mm, rad] at rest under the loads of ``t0``.
+def _solve_static(system: _System, t0: float, x0: np.ndarray):
+    """Least-squares solve of the five static equations from ``x0``: (q (5,), worst residual N)."""
+    sol = optimize.least_squares(
+        lambda q: system.static_residual(t0, q), x0, x_scale=_Q_SCALE, method="lm",
+        xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400,
+    )
+    return sol, float(np.max(np.abs(sol.fun)))
 
-    First the SI coordinate alone is bracketed (from the just-touching pose zero, scanning
-    ``step_mm`` steps up to ``search_mm`` either way) and solved, then all five by least squares.
+
+def static_equilibrium(system: _System, t0: float = 0.0, search_mm: float = 20.0,
+                       step_mm: float = 0.25, guess=None, accept: float = 1e-2) -> tuple[np.ndarray, float]:
+    """Machine coordinates q (5,) [mm, mm, rad, mm, rad] at rest under the loads of ``t0``, and
+    the largest generalized-force residual left there (N; N·mm scaled to N at 50 mm).
+
+    The least-squares solve aims at residuals of 1e-6 x the axial load. A residual up to
+    ``accept`` x the axial load (1 %: below a newton on the 168 N swing load) is accepted and
+    reported, because a Kriging surrogate near the edge of its training box may have no exact
+    equilibrium there; the start-up transient it causes is of that size.
+
+    With a ``guess`` (5,) (e.g. a contact model's ``static_guess()``: a surrogate is only valid
+    inside its training box, so a search from pose zero can wander where it extrapolates), all
+    five are first solved by least squares from it. Otherwise, or if that fails, the SI
+    coordinate alone is bracketed (from the just-touching pose zero, scanning ``step_mm`` steps
+    up to ``search_mm`` either way) and solved, then all five by least squares.
     Raises :class:`SimulationError` if the axial load is not compressive, no contact is found,
     or the residual does not vanish.
     """
@@ -198,6 +216,16 @@ def static_equilibrium(system: _System, t0: float = 0.0, search_mm: float = 20.0
         raise SimulationError(
             f"axial force at t={t0} s is {f_ax:.6g} N; a static start needs a compressive (> 0) load"
         )
+    best = None
+    if guess is not None:
+        try:
+            sol, worst = _solve_static(system, t0, np.asarray(guess, dtype=float))
+            if np.all(np.isfinite(sol.x)):
+                if worst <= accept * max(f_ax, 1.0):
+                    return sol.x, worst
+                best = (sol, worst)
+        except _Diverged:
+            pass  # fall back to the scan from pose zero
 
     def r_si(s):
         q = np.array([0.0, 0.0, 0.0, s, 0.0])
@@ -244,21 +272,19 @@ def static_equilibrium(system: _System, t0: float = 0.0, search_mm: float = 20.0
     s0 = optimize.brentq(r_si, s_lo, s_hi, xtol=1e-9)
     x0 = np.array([0.0, 0.0, 0.0, s0, 0.0])
     try:
-        sol = optimize.least_squares(
-            lambda q: system.static_residual(t0, q), x0, x_scale=_Q_SCALE, method="lm",
-            xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400,
-        )
+        sol, worst = _solve_static(system, t0, x0)
     except _Diverged as exc:
         raise SimulationError(f"static equilibrium search at t={t0} s failed: {exc}") from None
-    worst = float(np.max(np.abs(sol.fun)))
-    if not np.all(np.isfinite(sol.x)) or worst > 1e-6 * max(f_ax, 1.0):
-        raise SimulationError(
-            f"no static equilibrium at t={t0} s: the best machine state "
-            f"{np.round(sol.x, 6).tolist()} [a mm, m mm, psi rad, s mm, phi rad] leaves a "
-            f"residual of {worst:.3g} N (generalized forces {np.round(sol.fun, 4).tolist()}); "
-            f"check the restraint and the applied AP force / IE torque at t=0"
-        )
-    return sol.x
+    if best is not None and (not np.all(np.isfinite(sol.x)) or best[1] < worst):
+        sol, worst = best
+    if np.all(np.isfinite(sol.x)) and worst <= accept * max(f_ax, 1.0):
+        return sol.x, worst
+    raise SimulationError(
+        f"no static equilibrium at t={t0} s: the best machine state "
+        f"{np.round(sol.x, 6).tolist()} [a mm, m mm, psi rad, s mm, phi rad] leaves a "
+        f"residual of {worst:.3g} N (generalized forces {np.round(sol.fun, 4).tolist()}); "
+        f"check the restraint and the applied AP force / IE torque at t=0"
+    )
 
 
 def default_atol() -> np.ndarray:
@@ -467,9 +493,11 @@ def simulate(
     counter = _Counter(contact_model)
     system = _System(counter, profile, machine, restraint)
     if initial_state is None:
-        q0 = static_equilibrium(system)
+        hint = getattr(contact_model, "static_guess", None)
+        q0, static_residual = static_equilibrium(system, guess=hint() if callable(hint) else None)
         y0 = np.concatenate([q0, np.zeros(5)])
     else:
+        static_residual = None
         y0 = np.asarray(initial_state, dtype=float)
         if y0.shape != (10,) or not np.all(np.isfinite(y0)):
             raise SimulationError(f"initial_state must be 10 finite numbers, got {initial_state!r}")
@@ -485,6 +513,7 @@ def simulate(
         "initial_machine_state": y0.tolist(),
         "initial_machine_state_units": "[a mm, m mm, psi rad, s mm, phi rad] and rates per s",
         "start": "static equilibrium at t=0" if initial_state is None else "given initial_state",
+        "static_residual_N": static_residual,
         "gravity_note": "gravity_mm_s2 = 0 means the femoral assembly's weight is servo-compensated",
     }
     if solver == "radau5":

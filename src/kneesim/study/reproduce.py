@@ -135,7 +135,7 @@ def reproduce(
     ef_dir, key = out_dir / "ef_simulation", settings.stage_key("ef_simulation")
     if _stage_done(ef_dir, key):
         _log("stage 1/4 EF simulation: reusing the finished run in " + str(ef_dir), progress)
-        ef_result = read_trajectory_csv(ef_dir / "trajectory.csv")
+        ef_result = read_trajectory_csv(ef_dir / "trajectory.csv", ef_dir / "summary.json")
         ef_summary = json.loads((ef_dir / "summary.json").read_text())
         reused.append("ef_simulation")
     else:
@@ -166,15 +166,16 @@ def reproduce(
     sur_dir, key = out_dir / "surrogate_simulation", settings.stage_key("surrogate_simulation")
     if _stage_done(sur_dir, key):
         _log("stage 3/4 surrogate simulation: reusing the finished run in " + str(sur_dir), progress)
-        sur_result = read_trajectory_csv(sur_dir / "trajectory.csv")
+        sur_result = read_trajectory_csv(sur_dir / "trajectory.csv", sur_dir / "summary.json")
         sur_summary = json.loads((sur_dir / "summary.json").read_text())
         reused.append("surrogate_simulation")
     else:
         _log("stage 3/4 surrogate simulation", progress)
-        surrogate.reset_counters()
         sur_result, _ = _run_simulation_stage(sur_dir, surrogate, settings, progress,
                                               {**summary_extra, "contact_model": "surrogate"})
-        counts = {"out_of_box_queries": surrogate.out_of_box_count, "surrogate_queries": surrogate.query_count}
+        # counted by the compiled right-hand side (integration queries)
+        counts = {"out_of_box_queries": sur_result.settings.get("surrogate_out_of_box"),
+                  "surrogate_queries": sur_result.settings.get("surrogate_queries")}
         summary = json.loads((sur_dir / "summary.json").read_text())
         summary.update(counts)
         (sur_dir / "summary.json").write_text(json.dumps(summary, indent=2))

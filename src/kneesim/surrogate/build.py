@@ -309,6 +309,8 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         # Timings stay out of the model file (build_report.json has them): same build, same file.
         "cv_table": {n: [{k: v for k, v in row.items() if k != "fit_s"} for row in rows] for n, rows in cv_table.items()},
         "chosen": chosen,
+        # where simulations with this surrogate start their static-equilibrium search
+        "baseline_equilibrium_machine_q": (baseline.settings or {}).get("equilibrium_machine_q"),
     }
     training = {k: tr[k] for k in ("indices", "inputs", "poses", "loads")}
     model = SurrogateContactModel({n: models[n] for n in ("Fy", "Tx")},

@@ -129,6 +129,13 @@ class SurrogateContactModel:
         self.query_count = 0
         self.out_of_box_count = 0
 
+    def static_guess(self):
+        """Machine coordinates (5,) [a mm, m mm, psi rad, s mm, phi rad] of the EF baseline's
+        static start (recorded at build time), where a simulation's static-equilibrium search
+        should begin: the surrogate is only valid inside its training box. None if unknown."""
+        q = self.meta.get("baseline_equilibrium_machine_q")
+        return None if q is None else np.asarray(q, dtype=float)
+
     def reduced_pose(self, pose) -> np.ndarray:
         """The forward models' input (6,): ``pose`` with ``yt`` and ``xr`` measured from the
         reference-load pose (mm, deg; see the module docstring). The pose itself when the model
