@@ -170,3 +170,39 @@ def test_compiled_output_rows_equal_the_python_evaluation():
     expect = np.array([prof.at(t)[1:] for t in fast.time_s])
     np.testing.assert_allclose(fast.applied, expect, rtol=1e-10, atol=1e-9)
     assert fast.settings["contact_evaluations"]["output"] == fast.time_s.size
+
+
+@dataclass(frozen=True)
+class NarrowSpring(PySpring):
+    """A contact defined only in a 0.1 mm window of yt around -10 mm (NaN elsewhere, as a model
+    that refuses to extrapolate), with an optional static guess inside the window."""
+
+    guess: tuple | None = None
+
+    def loads(self, pose):
+        pose = np.asarray(pose, dtype=float)
+        if not -10.1 <= pose[1] <= -10.0:
+            return np.full(6, np.nan)
+        return -self.K @ (pose - np.array([0.0, -10.0, 0.0, 0.0, 0.0, 0.0]))
+
+    def static_guess(self):
+        return None if self.guess is None else np.asarray(self.guess)
+
+
+def test_static_start_searches_from_the_models_guess():
+    from kneesim.dynamics.simulate import SimulationError
+
+    with pytest.raises(SimulationError, match="no static equilibrium"):
+        simulate(NarrowSpring(K), progress=False)  # the scan from pose zero steps over the window
+    from kneesim.dynamics.simulate import _Counter, _System, static_equilibrium
+    from kneesim.dynamics.machine import MachineParameters
+    from kneesim.dynamics.profile import builtin_profile
+    from kneesim.dynamics.restraints import ISO_14243_1_2009_CR
+
+    model = NarrowSpring(K, guess=(0.0, 0.0, 0.0, -10.05, 0.0))
+    system = _System(_Counter(model), builtin_profile(), MachineParameters(), ISO_14243_1_2009_CR)
+    q, residual = static_equilibrium(system, guess=model.static_guess())
+    f_ax = builtin_profile().at(0.0)[1]
+    assert -10.1 < q[3] < -10.0
+    assert model.loads(relative_pose(q, 0.0))[1] == pytest.approx(f_ax, rel=1e-6)  # contact Fy carries the load
+    assert residual < 1e-6 * f_ax
