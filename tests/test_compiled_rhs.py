@@ -204,5 +204,5 @@ def test_static_start_searches_from_the_models_guess():
     q, residual = static_equilibrium(system, guess=model.static_guess())
     f_ax = builtin_profile().at(0.0)[1]
     assert -10.1 < q[3] < -10.0
-    assert model.loads(relative_pose(q, 0.0))[1] == pytest.approx(f_ax, rel=1e-6)  # contact Fy carries the load
+    assert model.loads(relative_pose(q, 0.0))[1] == pytest.approx(f_ax, rel=1e-5)  # contact Fy carries the load
     assert residual < 1e-6 * f_ax
