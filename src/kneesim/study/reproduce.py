@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -81,32 +81,40 @@ def _mark_done(stage_dir: Path, key: str, extra: dict) -> None:
     tmp.replace(stage_dir / "stage.json")
 
 
-def _simulate(contact_model, settings: StudySettings, progress: bool):
+def _profile(settings: StudySettings):
     from kneesim.dynamics.profile import builtin_profile, load_profile_csv
+
+    return load_profile_csv(settings.profile_csv) if settings.profile_csv else builtin_profile()
+
+
+def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, settings: StudySettings,
+                      progress: bool, extra_summary: dict, reused: list):
+    """Run one simulation stage into ``stage_dir`` - or reuse its finished run - and return
+    (SimulationResult, summary dict). Surrogate query counts (from the compiled right-hand
+    side) go into the summary; out-of-box queries are warned about once, at the end."""
+    from kneesim.dynamics.output import read_trajectory_csv, write_simulation_outputs
     from kneesim.dynamics.restraints import restraint_by_name
     from kneesim.dynamics.simulate import simulate
 
-    profile = load_profile_csv(settings.profile_csv) if settings.profile_csv else builtin_profile()
-    result = simulate(
-        contact_model,
-        profile=profile,
-        restraint=restraint_by_name(settings.restraint),
-        cycles=settings.cycles,
-        progress=progress,
-        **settings.simulation,
-    )
-    return result, profile
-
-
-def _run_simulation_stage(stage_dir: Path, contact_model, settings, progress, extra_summary):
-    from kneesim.dynamics.output import write_simulation_outputs
-
-    result, profile = _simulate(contact_model, settings, progress)
+    traj, summ = stage_dir / "trajectory.csv", stage_dir / "summary.json"
+    if _stage_done(stage_dir, key):
+        _log(f"{label}: reusing the finished run in {stage_dir}", progress)
+        reused.append(stage_dir.name)
+        return read_trajectory_csv(traj, summ), json.loads(summ.read_text())
+    _log(label, progress)
+    result = simulate(contact_model, profile=_profile(settings), restraint=restraint_by_name(settings.restraint),
+                      cycles=settings.cycles, progress=progress, **settings.simulation)
+    counts = {"out_of_box_queries": result.settings.get("surrogate_out_of_box"),
+              "surrogate_queries": result.settings.get("surrogate_queries")}
     stage_dir.mkdir(parents=True, exist_ok=True)
-    write_simulation_outputs(result, stage_dir, extra_summary=extra_summary)
+    write_simulation_outputs(result, stage_dir, extra_summary={**extra_summary, **counts})
     if result.status != "ok":
         raise RuntimeError(f"simulation in {stage_dir} did not finish: {result.message}")
-    return result, profile
+    if counts["out_of_box_queries"]:
+        print(f"warning: {counts['out_of_box_queries']} of {counts['surrogate_queries']} surrogate "
+              "queries were outside its training box", flush=True)
+    _mark_done(stage_dir, key, {"cpu_s": result.cpu_s})
+    return result, json.loads(summ.read_text())
 
 
 def reproduce(
@@ -118,7 +126,6 @@ def reproduce(
 ) -> dict:
     """Run (or resume) the study into ``out_dir``; return the report dict (also written to
     ``out_dir/report.json``, ``report.md`` and ``figure1.png``)."""
-    from kneesim.dynamics.output import read_trajectory_csv
     from kneesim.surrogate.build import BuildSettings, build_surrogate
     from kneesim.surrogate.executors import make_executor
     from kneesim.surrogate.model import load_surrogate
@@ -132,18 +139,9 @@ def reproduce(
     summary_extra = {"contact": settings.contact.to_dict()}
 
     # 1. EF dynamic simulation (the baseline; it also defines the design space)
-    ef_dir, key = out_dir / "ef_simulation", settings.stage_key("ef_simulation")
-    if _stage_done(ef_dir, key):
-        _log("stage 1/4 EF simulation: reusing the finished run in " + str(ef_dir), progress)
-        ef_result = read_trajectory_csv(ef_dir / "trajectory.csv", ef_dir / "summary.json")
-        ef_summary = json.loads((ef_dir / "summary.json").read_text())
-        reused.append("ef_simulation")
-    else:
-        _log("stage 1/4 EF simulation", progress)
-        ef_result, _ = _run_simulation_stage(ef_dir, ef_model, settings, progress,
-                                             {**summary_extra, "contact_model": "ef"})
-        ef_summary = json.loads((ef_dir / "summary.json").read_text())
-        _mark_done(ef_dir, key, {"cpu_s": ef_result.cpu_s})
+    ef_result, ef_summary = _simulation_stage(
+        "stage 1/4 EF simulation", out_dir / "ef_simulation", settings.stage_key("ef_simulation"),
+        ef_model, settings, progress, {**summary_extra, "contact_model": "ef"}, reused)
 
     # 2. surrogate build
     model_dir, key = out_dir / "surrogate_model", settings.stage_key("surrogate_build")
@@ -163,27 +161,10 @@ def reproduce(
         _mark_done(model_dir, key, {"build_s": build_report.get("build_s")})
 
     # 3. surrogate dynamic simulation, same profile and solver settings
-    sur_dir, key = out_dir / "surrogate_simulation", settings.stage_key("surrogate_simulation")
-    if _stage_done(sur_dir, key):
-        _log("stage 3/4 surrogate simulation: reusing the finished run in " + str(sur_dir), progress)
-        sur_result = read_trajectory_csv(sur_dir / "trajectory.csv", sur_dir / "summary.json")
-        sur_summary = json.loads((sur_dir / "summary.json").read_text())
-        reused.append("surrogate_simulation")
-    else:
-        _log("stage 3/4 surrogate simulation", progress)
-        sur_result, _ = _run_simulation_stage(sur_dir, surrogate, settings, progress,
-                                              {**summary_extra, "contact_model": "surrogate"})
-        # counted by the compiled right-hand side (integration queries)
-        counts = {"out_of_box_queries": sur_result.settings.get("surrogate_out_of_box"),
-                  "surrogate_queries": sur_result.settings.get("surrogate_queries")}
-        summary = json.loads((sur_dir / "summary.json").read_text())
-        summary.update(counts)
-        (sur_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        if counts["out_of_box_queries"]:
-            print(f"warning: {counts['out_of_box_queries']} of {counts['surrogate_queries']} surrogate "
-                  "queries were outside its training box", flush=True)
-        sur_summary = summary
-        _mark_done(sur_dir, key, {"cpu_s": sur_result.cpu_s})
+    sur_result, sur_summary = _simulation_stage(
+        "stage 3/4 surrogate simulation", out_dir / "surrogate_simulation",
+        settings.stage_key("surrogate_simulation"), surrogate, settings, progress,
+        {**summary_extra, "contact_model": "surrogate"}, reused)
 
     # 4. comparison, report, figure
     _log("stage 4/4 comparison, report and figure", progress)
@@ -194,7 +175,7 @@ def reproduce(
         "surrogate_build": float(build_report.get("build_s", float("nan"))),
     }
     speedup = cpu["ef_simulation"] / max(cpu["surrogate_simulation"], 1e-12)
-    period_s = _period(settings)
+    period_s = float(_profile(settings).period_s)
     peak = int(np.argmax(ef_result.applied[:, 0]))
     state = ef_model.evaluate(ef_result.pose[peak])
     plot_figure1(
@@ -229,13 +210,6 @@ def reproduce(
     write_report_json(report, out_dir)
     write_report_md({**report, "seed_bounds": report["seed_bounds"]["check"]}, out_dir)
     return report
-
-
-def _period(settings: StudySettings) -> float:
-    from kneesim.dynamics.profile import builtin_profile, load_profile_csv
-
-    profile = load_profile_csv(settings.profile_csv) if settings.profile_csv else builtin_profile()
-    return float(profile.period_s)
 
 
 def _implant_label(spec: ImplantSpec) -> str:
