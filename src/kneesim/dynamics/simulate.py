@@ -194,13 +194,14 @@ def _solve_static(system: _System, t0: float, x0: np.ndarray):
 
 
 def static_equilibrium(system: _System, t0: float = 0.0, search_mm: float = 20.0,
-                       step_mm: float = 0.25, guess=None, accept: float = 1e-2) -> tuple[np.ndarray, float]:
+                       step_mm: float = 0.25, guess=None, accept: float = 5e-2) -> tuple[np.ndarray, float]:
     """Machine coordinates q (5,) [mm, mm, rad, mm, rad] at rest under the loads of ``t0``, and
     the largest generalized-force residual left there (N; N·mm scaled to N at 50 mm).
 
-    The least-squares solve aims at residuals of 1e-6 x the axial load. A residual up to
-    ``accept`` x the axial load (1 %: below a newton on the 168 N swing load) is accepted and
-    reported, because a Kriging surrogate near the edge of its training box may have no exact
+    The least-squares solve drives the residual to round-off when an equilibrium exists. A
+    residual up to ``accept`` x the axial load (5 %: ~8 N on the 168 N heel-strike load) is
+    accepted and reported (``settings["static_residual_N"]``), because a Kriging surrogate at
+    the edge of its training box (t = 0 is at the edge of the flexion range) may have no exact
     equilibrium there; the start-up transient it causes is of that size.
 
     With a ``guess`` (5,) (e.g. a contact model's ``static_guess()``: a surrogate is only valid
