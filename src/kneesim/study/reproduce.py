@@ -7,6 +7,7 @@ from its own store of static analyses.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -23,6 +24,7 @@ from kneesim.study.figure import plot_figure1
 from kneesim.study.report import write_report_json, write_report_md
 
 STAGES = ("ef_simulation", "surrogate_build", "surrogate_simulation")
+TIMING_REPEATS = 3
 
 
 @dataclass(frozen=True)
@@ -102,8 +104,15 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, sett
         reused.append(stage_dir.name)
         return read_trajectory_csv(traj, summ), json.loads(summ.read_text())
     _log(label, progress)
-    result = simulate(contact_model, profile=_profile(settings), restraint=restraint_by_name(settings.restraint),
-                      cycles=settings.cycles, progress=progress, **settings.simulation)
+    run = dict(profile=_profile(settings), restraint=restraint_by_name(settings.restraint),
+               cycles=settings.cycles, **settings.simulation)
+    result = simulate(contact_model, progress=progress, **run)
+    # CPU is measured as the median of TIMING_REPEATS identical runs (a 30 ms surrogate run
+    # varies by +-30 % from run to run on a shared machine); the runs are deterministic.
+    cpu_runs = [result.cpu_s] + [simulate(contact_model, progress=False, **run).cpu_s
+                                 for _ in range(TIMING_REPEATS - 1) if result.status == "ok"]
+    result = dataclasses.replace(result, cpu_s=float(np.median(cpu_runs)))
+    extra_summary = {**extra_summary, "cpu_s_runs": cpu_runs, "cpu_s_is": f"median of {len(cpu_runs)} runs"}
     counts = {"out_of_box_queries": result.settings.get("surrogate_out_of_box"),
               "surrogate_queries": result.settings.get("surrogate_queries")}
     stage_dir.mkdir(parents=True, exist_ok=True)
