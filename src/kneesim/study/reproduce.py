@@ -7,7 +7,6 @@ from its own store of static analyses.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import time
@@ -95,7 +94,6 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, sett
     (SimulationResult, summary dict). Surrogate query counts (from the compiled right-hand
     side) go into the summary; out-of-box queries are warned about once, at the end."""
     from kneesim.dynamics.output import read_trajectory_csv, write_simulation_outputs
-    from kneesim.dynamics.restraints import restraint_by_name
     from kneesim.dynamics.simulate import simulate
 
     traj, summ = stage_dir / "trajectory.csv", stage_dir / "summary.json"
@@ -104,15 +102,7 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, sett
         reused.append(stage_dir.name)
         return read_trajectory_csv(traj, summ), json.loads(summ.read_text())
     _log(label, progress)
-    run = dict(profile=_profile(settings), restraint=restraint_by_name(settings.restraint),
-               cycles=settings.cycles, **settings.simulation)
-    result = simulate(contact_model, progress=progress, **run)
-    # CPU is measured as the median of TIMING_REPEATS identical runs (a 30 ms surrogate run
-    # varies by +-30 % from run to run on a shared machine); the runs are deterministic.
-    cpu_runs = [result.cpu_s] + [simulate(contact_model, progress=False, **run).cpu_s
-                                 for _ in range(TIMING_REPEATS - 1) if result.status == "ok"]
-    result = dataclasses.replace(result, cpu_s=float(np.median(cpu_runs)))
-    extra_summary = {**extra_summary, "cpu_s_runs": cpu_runs, "cpu_s_is": f"median of {len(cpu_runs)} runs"}
+    result = simulate(contact_model, progress=progress, **_simulation_run_kwargs(settings))
     counts = {"out_of_box_queries": result.settings.get("surrogate_out_of_box"),
               "surrogate_queries": result.settings.get("surrogate_queries")}
     stage_dir.mkdir(parents=True, exist_ok=True)
@@ -124,6 +114,30 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, sett
               "queries were outside its training box", flush=True)
     _mark_done(stage_dir, key, {"cpu_s": result.cpu_s})
     return result, json.loads(summ.read_text())
+
+
+def _simulation_run_kwargs(settings: StudySettings) -> dict:
+    from kneesim.dynamics.restraints import restraint_by_name
+
+    return dict(profile=_profile(settings), restraint=restraint_by_name(settings.restraint),
+                cycles=settings.cycles, **settings.simulation)
+
+
+def repeated_cpu(models: dict, settings: StudySettings, repeats: int = TIMING_REPEATS) -> dict:
+    """Median CPU seconds (integration + output recording) of one simulation with each of
+    ``models`` {name: ContactModel}, each timed over ``repeats`` runs in a row - as a sensitivity
+    or optimisation study runs many simulations with one model - after the stages, so that both
+    are timed in the same state of the machine. (Timed once each where the stages ran, the
+    surrogate simulation right after the build's minutes of full load took ~40 ms, in a block of
+    runs ~28 ms; timed in turns with EF, whose meshes evict the surrogate's 0.2 MB of Kriging
+    data from the caches, ~40 ms too.) The simulations are deterministic; only their time is
+    taken. Returns {name: {"median": s, "runs": [s, ...]}}."""
+    from kneesim.dynamics.simulate import simulate
+
+    run = _simulation_run_kwargs(settings)
+    runs = {name: [simulate(model, progress=False, **run).cpu_s for _ in range(repeats)]
+            for name, model in models.items()}
+    return {name: {"median": float(np.median(v)), "runs": v} for name, v in runs.items()}
 
 
 def reproduce(
@@ -178,9 +192,11 @@ def reproduce(
     # 4. comparison, report, figure
     _log("stage 4/4 comparison, report and figure", progress)
     errors = compare(ef_result, sur_result)
+    _log(f"timing the EF and the surrogate simulation ({TIMING_REPEATS} runs each)", progress)
+    timing = repeated_cpu({"ef_simulation": ef_model, "surrogate_simulation": surrogate}, settings)
     cpu = {
-        "ef_simulation": float(ef_summary["cpu_s"]),
-        "surrogate_simulation": float(sur_summary["cpu_s"]),
+        "ef_simulation": timing["ef_simulation"]["median"],
+        "surrogate_simulation": timing["surrogate_simulation"]["median"],
         "surrogate_build": float(build_report.get("build_s", float("nan"))),
     }
     speedup = cpu["ef_simulation"] / max(cpu["surrogate_simulation"], 1e-12)
@@ -199,6 +215,11 @@ def reproduce(
         "compared_samples": errors["n_samples"],
         "cpu_s": cpu,
         "speedup": speedup,
+        "cpu_timing": {"method": f"median of {TIMING_REPEATS} runs in a row per model, after the stages; "
+                                 "integration + output recording (JIT set-up and static start excluded)",
+                       "runs_s": {k: v["runs"] for k, v in timing.items()},
+                       "stage_runs_s": {"ef_simulation": float(ef_summary["cpu_s"]),
+                                        "surrogate_simulation": float(sur_summary["cpu_s"])}},
         "rhs_evaluations": {"ef_simulation": ef_summary.get("rhs_evaluations"),
                             "surrogate_simulation": sur_summary.get("rhs_evaluations")},
         "sampling": {k: build_report.get(k) for k in
