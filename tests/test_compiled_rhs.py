@@ -206,3 +206,14 @@ def test_static_start_searches_from_the_models_guess():
     assert -10.1 < q[3] < -10.0
     assert model.loads(relative_pose(q, 0.0))[1] == pytest.approx(f_ax, rel=1e-5)  # contact Fy carries the load
     assert residual < 1e-6 * f_ax
+
+
+def test_out_of_box_queries_are_warned_about_once_at_the_end():
+    from kneesim.dynamics.simulate import OutOfBoxWarning
+
+    small_box = CompiledSpring(K, box=(0.05,) * 6)  # the trajectory leaves this box
+    with pytest.warns(OutOfBoxWarning) as record:
+        res = simulate(small_box, progress=False)
+    assert len(record) == 1
+    assert str(res.settings["surrogate_out_of_box"]) in str(record[0].message)
+    assert res.settings["surrogate_out_of_box"] > 0

@@ -39,11 +39,15 @@ from kneesim.contact.laws import (
     UHMWPE_MODULUS_MPA,
     UHMWPE_POISSON,
     check_law,
+    element_pressure_mpa,
     foundation_modulus_mpa,
     pressure_mpa,
 )
 from kneesim.geometry.grid import LATERAL, MEDIAL, ElementGrid
 from kneesim.geometry.pose import pose_to_transform
+
+
+QUADRATURES = ("linear", "centre")
 
 
 @dataclass(frozen=True)
@@ -54,6 +58,11 @@ class EFParameters:
     thickness_mm: layer thickness h (mm). law: ``"linear"`` or ``"nonlinear"``.
     lookback_mm: how far below each element its ray starts (mm); None = ``thickness_mm``.
     Penetrations beyond it cannot be measured (they are flagged, see :class:`ContactState`).
+    quadrature: how an element's pressure is integrated. ``"linear"`` (default): the pressure
+    law is integrated over the element with the penetration varying linearly across it, its
+    slope taken from the hit femoral facet (see the module docstring); loads are then smooth in
+    the pose as the patch edge sweeps over elements. ``"centre"``: the law at the element centre
+    (classic midpoint EF).
     """
 
     modulus_mpa: float = UHMWPE_MODULUS_MPA
@@ -61,6 +70,7 @@ class EFParameters:
     thickness_mm: float = DEFAULT_THICKNESS_MM
     law: str = "linear"
     lookback_mm: float | None = None
+    quadrature: str = "linear"
 
     def __post_init__(self):
         foundation_modulus_mpa(self.modulus_mpa, self.poisson)  # validates E and nu
@@ -71,6 +81,8 @@ class EFParameters:
             np.isfinite(self.lookback_mm) and self.lookback_mm > 0
         ):
             raise ValueError(f"EF lookback_mm must be > 0 or None, got {self.lookback_mm!r}")
+        if self.quadrature not in QUADRATURES:
+            raise ValueError(f"EF quadrature must be one of {', '.join(QUADRATURES)}; got {self.quadrature!r}")
 
     @property
     def foundation_modulus_mpa(self) -> float:
@@ -130,6 +142,50 @@ def _check_grid(grid: ElementGrid) -> None:
         raise ValueError("ElementGrid.normals must be unit vectors")
 
 
+def _lattice_spacing(values: np.ndarray) -> float | None:
+    """Spacing (mm) of the lattice coordinates ``values`` (k,), or None if not a lattice."""
+    u = np.unique(np.round(values, 9))
+    if u.size < 2:
+        return None
+    step = float(np.min(np.diff(u)))
+    return step if np.allclose(np.diff(u) / step, np.round(np.diff(u) / step), rtol=0, atol=1e-6) else None
+
+
+def _element_half_edges(grid: ElementGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Half-edge vectors (n, 3), (n, 3) mm of each element, in its tangent plane.
+
+    Grids from :mod:`kneesim.geometry.grid` are x-z lattices per compartment whose cells were
+    projected vertically onto the surface: the element is the tangent-plane parallelogram over
+    its footprint ``dx x dz``, half-edges ``(dx/2)(1, -n_x/n_y, 0)`` and ``(dz/2)(0, -n_z/n_y, 1)``
+    (its area is ``dx dz / n_y`` = ``A``). Any other grid (no lattice, or footprints that do not
+    match the areas): a square of area ``A`` in the tangent plane.
+    """
+    n = grid.normals
+    ha = np.zeros_like(n)
+    hb = np.zeros_like(n)
+    todo = np.ones(len(n), dtype=bool)
+    for code in (MEDIAL, LATERAL):
+        sel = np.flatnonzero(np.asarray(grid.compartment) == code)
+        if sel.size == 0 or np.any(n[sel, 1] < 0.05):
+            continue
+        dx, dz = _lattice_spacing(grid.centers[sel, 0]), _lattice_spacing(grid.centers[sel, 2])
+        if dx is None or dz is None or not np.allclose(grid.areas[sel] * n[sel, 1], dx * dz, rtol=1e-6):
+            continue
+        ny = n[sel, 1]
+        ha[sel] = 0.5 * dx * np.stack([np.ones_like(ny), -n[sel, 0] / ny, np.zeros_like(ny)], axis=1)
+        hb[sel] = 0.5 * dz * np.stack([np.zeros_like(ny), -n[sel, 2] / ny, np.ones_like(ny)], axis=1)
+        todo[sel] = False
+    if np.any(todo):
+        # any unit tangent pair: the cross product with the axis least aligned with n
+        axis = np.eye(3)[np.argmin(np.abs(n[todo]), axis=1)]
+        t1 = np.cross(n[todo], axis)
+        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+        half = 0.5 * np.sqrt(grid.areas[todo])[:, None]
+        ha[todo] = half * t1
+        hb[todo] = half * np.cross(n[todo], t1)
+    return ha, hb
+
+
 class EFContactModel:
     """Elastic-foundation contact between a rigid femoral mesh and an EF layer on the insert.
 
@@ -178,7 +234,15 @@ class EFContactModel:
             vertices=(verts - self._shift).astype(np.float32),
             indices=np.asarray(femoral.faces, dtype=np.int32),
         )
-        self._tfar = np.full(grid.n_elements, self._L, dtype=np.float32)
+        self._linear_quadrature = params.quadrature == "linear"
+        if self._linear_quadrature:
+            self._half_a, self._half_b = _element_half_edges(grid)
+            # Rays run a little past L, so that elements whose centre is clear but whose corner
+            # touches are found: up to a femoral slope of 1 (45 deg) relative to the element.
+            reach = np.linalg.norm(self._half_a, axis=1) + np.linalg.norm(self._half_b, axis=1)
+            self._tfar = (self._L + reach).astype(np.float32)
+        else:
+            self._tfar = np.full(grid.n_elements, self._L, dtype=np.float32)
 
     @classmethod
     def from_implant(cls, implant, grid_shape: tuple[int, int] = (63, 35), params: EFParameters = EFParameters()):
@@ -197,7 +261,9 @@ class EFContactModel:
         return self.grid.n_elements
 
     def _penetrations(self, pose):
-        """(idx (k,), d (k,) mm, n_back) of elements hit within the look-back distance."""
+        """(idx (k,), d (k,) mm, a (k,) mm, b (k,) mm, n_back) of the elements that may be in
+        contact: centre penetration ``d``, and how much it changes across each element
+        (``a``, ``b``: along its two half-edges; zeros for centre quadrature)."""
         R, p = pose_to_transform(pose)
         # femoral frame: x_f = R^T (x - p); as rows: (x - p) @ R; then shift to the scene centre.
         q = p + R @ self._shift
@@ -206,28 +272,42 @@ class EFContactModel:
         tri = self._scene.run(origins32, self._normals32 @ R32, dists=self._tfar)
         idx = np.flatnonzero(tri >= 0)
         if idx.size == 0:
-            return idx, np.zeros(0), 0
+            z = np.zeros(0)
+            return idx, z, z, z, 0
         tri = tri[idx]
         fn = self._tri_n[tri]
         origins = (self._origins[idx] - q) @ R  # float64, shifted femoral frame
         denom = np.einsum("ij,ij->i", self._normals[idx] @ R, fn)
-        t = np.einsum("ij,ij->i", self._tri_v0[tri] - origins, fn) / np.where(denom == 0, -1.0, denom)
+        denom_safe = np.where(denom == 0, -1.0, denom)
+        t = np.einsum("ij,ij->i", self._tri_v0[tri] - origins, fn) / denom_safe
         back = denom >= 0  # ray meets the surface from inside the femur: deeper than L
         d = np.where(back, self._L, np.minimum(self._L - t, self._L))
-        keep = d > 0
-        return idx[keep], d[keep], int(np.count_nonzero(back))
+        if not self._linear_quadrature:
+            keep = d > 0
+            z = np.zeros(int(np.count_nonzero(keep)))
+            return idx[keep], d[keep], z, z, int(np.count_nonzero(back))
+        # Moving the ray origin by s in the element plane moves the hit on the facet plane by
+        # -(s . n_f)/(n_e . n_f), so d changes by (s . n_f)/(n_e . n_f) (femoral frame).
+        slope = np.where(back, 0.0, 1.0 / denom_safe)
+        a = np.einsum("ij,ij->i", self._half_a[idx] @ R, fn) * slope
+        b = np.einsum("ij,ij->i", self._half_b[idx] @ R, fn) * slope
+        keep = d > -(np.abs(a) + np.abs(b))
+        return idx[keep], d[keep], a[keep], b[keep], int(np.count_nonzero(back))
 
-    def _pressures(self, d):
-        return pressure_mpa(d, self._K, self.params.thickness_mm, self.params.law)
+    def _pressures(self, d, a, b):
+        """Element pressures (k,) MPa from centre penetrations and their half-ranges (mm)."""
+        if not self._linear_quadrature:
+            return pressure_mpa(d, self._K, self.params.thickness_mm, self.params.law)
+        return element_pressure_mpa(d, a, b, self._K, self.params.thickness_mm, self.params.law)
 
     def loads(self, pose) -> np.ndarray:
         """Loads (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N mm] of the insert on the femur at ``pose``
         (6,) [xt, yt, zt mm, xr, yr, zr deg]; insert frame, torque about the insert origin.
         Raises :class:`kneesim.geometry.pose.PoseError` for a bad pose."""
-        idx, d = self._penetrations(pose)[:2]
+        idx, d, a, b, _ = self._penetrations(pose)
         if idx.size == 0:
             return np.zeros(6)
-        return self._pressures(d) @ self._unit_loads[idx]
+        return self._pressures(d, a, b) @ self._unit_loads[idx]
 
     def max_penetration_ratio(self, pose) -> float:
         """Largest element penetration over layer thickness, d / h (-), at ``pose`` (6,) [mm, deg].
@@ -237,21 +317,21 @@ class EFContactModel:
         L = h (default) the ratio approaches 1 before any element is lost (to grid resolution).
         """
         d = self._penetrations(pose)[1]
-        return float(d.max() / self.params.thickness_mm) if d.size else 0.0
+        return float(max(d.max(), 0.0) / self.params.thickness_mm) if d.size else 0.0
 
     def evaluate(self, pose) -> ContactState:
         """Full :class:`ContactState` at ``pose`` (6,) [mm, deg]: loads, pressure map,
         penetrations, per-compartment loads and layer-overrun diagnostics."""
-        idx, d, n_back = self._penetrations(pose)
+        idx, d, a, b, n_back = self._penetrations(pose)
         n = self.n_elements
         pressure = np.zeros(n)
         penetration = np.zeros(n)
         comp = np.zeros((2, 6))
         total = np.zeros(6)
         if idx.size:
-            p = self._pressures(d)
+            p = self._pressures(d, a, b)
             pressure[idx] = p
-            penetration[idx] = d
+            penetration[idx] = np.maximum(d, 0.0)
             unit = self._unit_loads[idx]
             med = self._medial[idx]
             comp[MEDIAL] = p[med] @ unit[med]

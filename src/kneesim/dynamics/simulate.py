@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,10 @@ JACOBIANS = ("contact", "fd")
 _Q_SCALE = np.array([1.0, 1.0, 0.02, 1.0, 0.02])
 _FD_STEP = 1e-6 * _Q_SCALE * 10  # 1e-5 mm, 2e-7 rad: far above round-off, far below contact size
 _RESIDUAL_SCALE = np.array([1.0, 1.0, 50.0, 1.0, 50.0])  # N, N, N mm -> N at 50 mm, ...
+
+
+class OutOfBoxWarning(UserWarning):
+    """A surrogate contact model was queried outside its training box during a simulation."""
 
 
 class SimulationError(RuntimeError):
@@ -633,6 +638,10 @@ def simulate(
             box = run.counts()
             settings["surrogate_queries"] = box["contact_evaluations"]
             settings["surrogate_out_of_box"] = box["out_of_box"]
+            if box["out_of_box"]:  # reported once, at the end (not per call)
+                warnings.warn(
+                    f"{box['out_of_box']} of {box['contact_evaluations']} contact-model queries were "
+                    f"outside the surrogate's training box (extrapolated)", OutOfBoxWarning, stacklevel=2)
     else:
         settings.update({"n_rhs_calls": int(ode.nfev), "n_jacobians": int(ode.njev),
                          "n_lu": int(getattr(ode, "nlu", 0))})

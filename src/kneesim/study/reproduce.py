@@ -92,7 +92,7 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, sett
                       progress: bool, extra_summary: dict, reused: list):
     """Run one simulation stage into ``stage_dir`` - or reuse its finished run - and return
     (SimulationResult, summary dict). Surrogate query counts (from the compiled right-hand
-    side) go into the summary; out-of-box queries are warned about once, at the end."""
+    side) go into the summary (the simulator warns about out-of-box queries once, at its end)."""
     from kneesim.dynamics.output import read_trajectory_csv, write_simulation_outputs
     from kneesim.dynamics.simulate import simulate
 
@@ -109,9 +109,6 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, sett
     write_simulation_outputs(result, stage_dir, extra_summary={**extra_summary, **counts})
     if result.status != "ok":
         raise RuntimeError(f"simulation in {stage_dir} did not finish: {result.message}")
-    if counts["out_of_box_queries"]:
-        print(f"warning: {counts['out_of_box_queries']} of {counts['surrogate_queries']} surrogate "
-              "queries were outside its training box", flush=True)
     _mark_done(stage_dir, key, {"cpu_s": result.cpu_s})
     return result, json.loads(summ.read_text())
 
