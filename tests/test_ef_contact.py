@@ -86,10 +86,17 @@ def test_sphere_linear_matches_closed_form(sphere):
     # a flat layer pushes only along +y; a centred sphere gives no torque
     assert abs(F[0]) + abs(F[2]) < 1e-9 * F[1]
     assert np.all(np.abs(F[3:]) < 1e-6 * F[1] * 8.0)
-    # the pressure under the lowest point is K d / h
+    # the pressure next to the lowest point: K d / h averaged over the element [0, e]^2 (linear
+    # quadrature; d ~ D - r^2 / 2R there) or at its centre (e/2, e/2) (centre quadrature)
     state = model.evaluate([0.0, R_MM - D_MM, 0.0, 0.0, 0.0, 0.0])
-    assert state.max_pressure_mpa == pytest.approx(params.foundation_modulus_mpa * D_MM / 8.0, rel=0.01)
-    assert state.max_penetration_ratio == pytest.approx(D_MM / 8.0, rel=0.01)
+    e = 8.0 / n
+    d_mean = D_MM - 2.0 * (e * e / 3.0) / (2.0 * R_MM)
+    assert state.max_pressure_mpa == pytest.approx(params.foundation_modulus_mpa * d_mean / 8.0, rel=0.002)
+    d_centre = D_MM - 2.0 * (e * e / 4.0) / (2.0 * R_MM)
+    assert state.max_penetration_ratio == pytest.approx(d_centre / 8.0, rel=0.002)
+    centre = EFContactModel(sphere, grid, EFParameters(quadrature="centre"))
+    assert centre.evaluate([0.0, R_MM - D_MM, 0, 0, 0, 0]).max_pressure_mpa == pytest.approx(
+        params.foundation_modulus_mpa * d_centre / 8.0, rel=0.002)
     np.testing.assert_array_equal(state.loads, F)
 
 
@@ -139,10 +146,11 @@ def test_compartments_split_and_sum(sphere):
     assert lateral.compartment_loads[MEDIAL, 1] == 0.0 and lateral.compartment_loads[LATERAL, 1] > 0
 
 
-def test_grid_refinement_converges(sphere):
+@pytest.mark.parametrize("quadrature", ["centre", "linear"])
+def test_grid_refinement_converges(sphere, quadrature):
     """RMS error over random in-plane offsets (so patch/grid alignment does not decide) falls
-    with every doubling of the grid."""
-    params = EFParameters()
+    with every doubling of the grid, down to the faceted sphere's own bias (~0.05 %)."""
+    params = EFParameters(quadrature=quadrature)
     expected = sphere_force_linear(params, R_MM, D_MM)
     offsets = np.random.default_rng(1).uniform(-0.5, 0.5, (6, 2))
     errors = []
@@ -150,7 +158,7 @@ def test_grid_refinement_converges(sphere):
         model = EFContactModel(sphere, flat_grid(8.0, n), params)
         e = [model.loads([ox, R_MM - D_MM, oz, 0, 0, 0])[1] / expected - 1 for ox, oz in offsets]
         errors.append(float(np.sqrt(np.mean(np.square(e)))))
-    assert all(a > b for a, b in zip(errors, errors[1:])), errors
+    assert all(a > b or b < 1e-3 for a, b in zip(errors, errors[1:])), errors
     assert errors[-1] < 0.002
 
 
@@ -261,3 +269,98 @@ def test_real_implant_loads_and_seats(dm_dir):
     assert st.compartment_loads[MEDIAL, 1] > 0.1 * st.loads[1]
     assert st.compartment_loads[LATERAL, 1] > 0.1 * st.loads[1]
 
+
+
+# --- element quadrature ----------------------------------------------------------------------
+
+
+def test_element_pressure_is_the_exact_mean_of_a_linear_field():
+    """Against a fine midpoint average over the element (any sign of the centre penetration)."""
+    from kneesim.contact.laws import element_pressure_mpa
+
+    K, h = 2000.0, 8.0
+    xi = (np.arange(800) + 0.5) / 400.0 - 1.0
+    X, Z = np.meshgrid(xi, xi)
+    cases = [(0.1, 0.3, 0.2), (-0.1, 0.3, -0.2), (0.05, 0.3, 1e-9), (0.02, 0.0, 0.05), (0.6, 0.3, 0.2), (-0.6, 0.3, 0.2)]
+    for dc, a, b in cases:
+        d = np.maximum(dc + a * X + b * Z, 0.0)
+        lin = element_pressure_mpa(np.array([dc]), np.array([a]), np.array([b]), K, h, "linear")[0]
+        assert lin == pytest.approx(K * d.mean() / h, rel=1e-5, abs=1e-9)
+        nonlin = element_pressure_mpa(np.array([dc]), np.array([a]), np.array([b]), K, h, "nonlinear")[0]
+        expected = pressure_mpa(d, K, h, "nonlinear").mean()
+        assert nonlin == pytest.approx(expected, rel=5e-4, abs=1e-9)  # exact to 2nd order in d/h
+    # no slope: the centre value
+    dc = np.array([-0.1, 0.0, 0.3])
+    np.testing.assert_allclose(element_pressure_mpa(dc, 0 * dc, 0 * dc, K, h, "nonlinear"),
+                               pressure_mpa(dc, K, h, "nonlinear"))
+
+
+def test_linear_quadrature_is_more_accurate_on_a_coarse_grid(sphere):
+    params = EFParameters()
+    expected = sphere_force_linear(params, R_MM, D_MM)
+    offsets = np.random.default_rng(2).uniform(-0.5, 0.5, (8, 2))
+    rms = {}
+    for quadrature in ("centre", "linear"):
+        model = EFContactModel(sphere, flat_grid(8.0, 8), EFParameters(quadrature=quadrature))
+        e = [model.loads([ox, R_MM - D_MM, oz, 0, 0, 0])[1] / expected - 1 for ox, oz in offsets]
+        rms[quadrature] = float(np.sqrt(np.mean(np.square(e))))
+    assert rms["linear"] < 0.3 * rms["centre"], rms
+
+
+def _with_fy(model, pose, target_n):
+    """``pose`` (6,) with yt (mm) set by bisection so that Fy = ``target_n`` (N)."""
+    pose = np.array(pose, dtype=float)
+    lo, hi = -5.0, 5.0
+    for _ in range(40):
+        pose[1] = 0.5 * (lo + hi)
+        lo, hi = (pose[1], hi) if model.loads(pose)[1] > target_n else (lo, pose[1])
+    return pose
+
+
+@pytest.fixture(scope="module")
+def builtin_pair():
+    """Built-in implant at 63 x 35 with each quadrature."""
+    from kneesim.geometry import parametric
+
+    implant = parametric.builtin_implant()
+    return {q: EFContactModel.from_implant(implant, (63, 35), EFParameters(quadrature=q)) for q in ("centre", "linear")}
+
+
+def test_linear_quadrature_loads_are_smoother_along_a_path(builtin_pair):
+    """Along fine loaded sweeps (ML shift; varus-valgus + flexion + AP), the grid noise - the
+    deviation from a smooth fit, and the RMS second difference - of Tx and Fy drops."""
+    base = _with_fy(builtin_pair["centre"], [0.5, 0.0, 0.2, 0.5, 2.0, 15.0], 2000.0)
+    s = np.linspace(0.0, 1.0, 401)
+    for step in ([0, 0, 1.0, 0, 0, 0], [0.5, 0, 0.2, 0.3, 1.0, 1.0]):
+        path = base + np.outer(s, step)
+        noise, d2 = {}, {}
+        for q, model in builtin_pair.items():
+            L = np.array([model.loads(p) for p in path])
+            assert L[:, 1].min() > 500.0  # loaded all along
+            noise[q] = [np.std(L[:, j] - np.polyval(np.polyfit(s, L[:, j], 5), s)) for j in (1, 3)]
+            d2[q] = [np.sqrt(np.mean(np.diff(L[:, j], 2) ** 2)) for j in (1, 3)]
+        for j in range(2):
+            assert noise["linear"][j] < 0.4 * noise["centre"][j], (step, noise)
+            assert d2["linear"][j] < 0.8 * d2["centre"][j], (step, d2)
+
+
+def test_linear_quadrature_converges_faster_with_the_grid(builtin_pair):
+    """63 x 35 against 127 x 71 (same quadrature) at random poses loaded to 2 kN."""
+    from kneesim.geometry import parametric
+
+    implant = parametric.builtin_implant()
+    rng = np.random.default_rng(5)
+    poses = np.column_stack([rng.uniform(-3, 3, 6), np.zeros(6), rng.uniform(-1, 1, 6),
+                             rng.uniform(-1, 1, 6), rng.uniform(-5, 5, 6), rng.uniform(0, 40, 6)])
+    err = {}
+    for q, coarse in builtin_pair.items():
+        fine = EFContactModel.from_implant(implant, (127, 71), EFParameters(quadrature=q))
+        diff = np.array([coarse.loads(p) - fine.loads(p) for p in (_with_fy(fine, p, 2000.0) for p in poses)])
+        err[q] = np.sqrt(np.mean(diff**2, axis=0))
+    assert err["linear"][1] < 0.5 * err["centre"][1], err  # Fy (N)
+    assert err["linear"][3] < 0.35 * err["centre"][3], err  # Tx (N mm)
+
+
+def test_bad_quadrature_rejected():
+    with pytest.raises(ValueError, match="quadrature"):
+        EFParameters(quadrature="gauss")

@@ -151,30 +151,49 @@ def _lattice_spacing(values: np.ndarray) -> float | None:
     return step if np.allclose(np.diff(u) / step, np.round(np.diff(u) / step), rtol=0, atol=1e-6) else None
 
 
-def _element_half_edges(grid: ElementGrid) -> tuple[np.ndarray, np.ndarray]:
-    """Half-edge vectors (n, 3), (n, 3) mm of each element, in its tangent plane.
+def _element_half_edges(grid: ElementGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Half-edge vectors (n, 3), (n, 3) mm of each element, in its tangent plane, and the insert
+    curvature's correction (n,) mm to the element-mean penetration.
 
     Grids from :mod:`kneesim.geometry.grid` are x-z lattices per compartment whose cells were
     projected vertically onto the surface: the element is the tangent-plane parallelogram over
     its footprint ``dx x dz``, half-edges ``(dx/2)(1, -n_x/n_y, 0)`` and ``(dz/2)(0, -n_z/n_y, 1)``
-    (its area is ``dx dz / n_y`` = ``A``). Any other grid (no lattice, or footprints that do not
-    match the areas): a square of area ``A`` in the tangent plane.
+    (its area is ``dx dz / n_y`` = ``A``). The insert surface departs from that plane by
+    ``-(s . dn(s))/2`` along the normal at an in-plane offset ``s`` (``dn``: the change of the
+    normal, by central differences of the lattice neighbours' normals, one-sided at a missing
+    neighbour, none without either); over the element that raises the mean penetration by
+    ``-sum_h (h . dn(h)) / 6``. Any other grid (no lattice, or footprints that do not match the
+    areas): a square of area ``A`` in the tangent plane, no curvature correction.
     """
     n = grid.normals
     ha = np.zeros_like(n)
     hb = np.zeros_like(n)
+    corr = np.zeros(len(n))
     todo = np.ones(len(n), dtype=bool)
     for code in (MEDIAL, LATERAL):
         sel = np.flatnonzero(np.asarray(grid.compartment) == code)
         if sel.size == 0 or np.any(n[sel, 1] < 0.05):
             continue
-        dx, dz = _lattice_spacing(grid.centers[sel, 0]), _lattice_spacing(grid.centers[sel, 2])
+        x, z = grid.centers[sel, 0], grid.centers[sel, 2]
+        dx, dz = _lattice_spacing(x), _lattice_spacing(z)
         if dx is None or dz is None or not np.allclose(grid.areas[sel] * n[sel, 1], dx * dz, rtol=1e-6):
             continue
         ny = n[sel, 1]
         ha[sel] = 0.5 * dx * np.stack([np.ones_like(ny), -n[sel, 0] / ny, np.zeros_like(ny)], axis=1)
         hb[sel] = 0.5 * dz * np.stack([np.zeros_like(ny), -n[sel, 2] / ny, np.ones_like(ny)], axis=1)
         todo[sel] = False
+        # lattice (i, j) -> element, -1 where the element was dropped; padded by one each side
+        i = np.rint((x - x.min()) / dx).astype(int) + 1
+        j = np.rint((z - z.min()) / dz).astype(int) + 1
+        where = np.full((i.max() + 2, j.max() + 2), -1)
+        where[i, j] = sel
+        for h, (di, dj) in ((ha, (1, 0)), (hb, (0, 1))):
+            up, down = where[i + di, j + dj], where[i - di, j - dj]
+            n_up = np.where((up >= 0)[:, None], n[up], n[sel])
+            n_down = np.where((down >= 0)[:, None], n[down], n[sel])
+            steps = (up >= 0).astype(float) + (down >= 0)
+            dn = (n_up - n_down) * np.where(steps > 0, 0.5 / np.maximum(steps, 1.0), 0.0)[:, None]
+            corr[sel] -= np.einsum("ij,ij->i", h[sel], dn) / 6.0  # dn is per half-edge h
     if np.any(todo):
         # any unit tangent pair: the cross product with the axis least aligned with n
         axis = np.eye(3)[np.argmin(np.abs(n[todo]), axis=1)]
@@ -183,7 +202,7 @@ def _element_half_edges(grid: ElementGrid) -> tuple[np.ndarray, np.ndarray]:
         half = 0.5 * np.sqrt(grid.areas[todo])[:, None]
         ha[todo] = half * t1
         hb[todo] = half * np.cross(n[todo], t1)
-    return ha, hb
+    return ha, hb, corr
 
 
 class EFContactModel:
@@ -228,6 +247,17 @@ class EFContactModel:
         fn_len = np.linalg.norm(fn, axis=1)
         fn_len[fn_len == 0] = 1.0
         self._tri_n = fn / fn_len[:, None]
+        # Barycentric data of each facet (hit point -> weights of its vertex normals), for the
+        # penetration slope of the linear quadrature: interpolated normals make the slope
+        # continuous across facet edges (facet normals would jump there, and so would loads).
+        e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+        d00, d01, d11 = (np.einsum("ij,ij->i", u, v) for u, v in ((e1, e1), (e1, e2), (e2, e2)))
+        det = d00 * d11 - d01 * d01
+        det[det == 0] = 1.0
+        self._tri_e = np.stack([e1, e2], axis=1)  # (m, 2, 3) mm
+        self._tri_gram_inv = np.stack([d11, -d01, -d01, d00], axis=1).reshape(-1, 2, 2) / det[:, None, None]
+        self._vert_n = np.asarray(femoral.vertex_normals, dtype=float)
+        self._faces = np.asarray(femoral.faces)
         self._scene = rtcore_scene.EmbreeScene()
         TriangleMesh(
             scene=self._scene,
@@ -236,7 +266,7 @@ class EFContactModel:
         )
         self._linear_quadrature = params.quadrature == "linear"
         if self._linear_quadrature:
-            self._half_a, self._half_b = _element_half_edges(grid)
+            self._half_a, self._half_b, self._insert_curv = _element_half_edges(grid)
             # Rays run a little past L, so that elements whose centre is clear but whose corner
             # touches are found: up to a femoral slope of 1 (45 deg) relative to the element.
             reach = np.linalg.norm(self._half_a, axis=1) + np.linalg.norm(self._half_b, axis=1)
@@ -261,9 +291,10 @@ class EFContactModel:
         return self.grid.n_elements
 
     def _penetrations(self, pose):
-        """(idx (k,), d (k,) mm, a (k,) mm, b (k,) mm, n_back) of the elements that may be in
-        contact: centre penetration ``d``, and how much it changes across each element
-        (``a``, ``b``: along its two half-edges; zeros for centre quadrature)."""
+        """(idx (k,), d (k,), d_mean (k,), a (k,), b (k,) mm, n_back) of the elements that may be
+        in contact: centre penetration ``d``; for the linear quadrature its element mean
+        ``d_mean`` (curvature-corrected) and how much it changes from the centre to the middle
+        of each pair of opposite edges (``a``, ``b``); ``d_mean = d``, ``a = b = 0`` otherwise."""
         R, p = pose_to_transform(pose)
         # femoral frame: x_f = R^T (x - p); as rows: (x - p) @ R; then shift to the scene centre.
         q = p + R @ self._shift
@@ -273,7 +304,7 @@ class EFContactModel:
         idx = np.flatnonzero(tri >= 0)
         if idx.size == 0:
             z = np.zeros(0)
-            return idx, z, z, z, 0
+            return idx, z, z, z, z, 0
         tri = tri[idx]
         fn = self._tri_n[tri]
         origins = (self._origins[idx] - q) @ R  # float64, shifted femoral frame
@@ -285,17 +316,37 @@ class EFContactModel:
         if not self._linear_quadrature:
             keep = d > 0
             z = np.zeros(int(np.count_nonzero(keep)))
-            return idx[keep], d[keep], z, z, int(np.count_nonzero(back))
-        # Moving the ray origin by s in the element plane moves the hit on the facet plane by
-        # -(s . n_f)/(n_e . n_f), so d changes by (s . n_f)/(n_e . n_f) (femoral frame).
-        slope = np.where(back, 0.0, 1.0 / denom_safe)
-        a = np.einsum("ij,ij->i", self._half_a[idx] @ R, fn) * slope
-        b = np.einsum("ij,ij->i", self._half_b[idx] @ R, fn) * slope
-        keep = d > -(np.abs(a) + np.abs(b))
-        return idx[keep], d[keep], a[keep], b[keep], int(np.count_nonzero(back))
+            return idx[keep], d[keep], d[keep], z, z, int(np.count_nonzero(back))
+        # Moving the ray origin by s in the element plane moves the hit on the femoral surface
+        # (normal N there) by about -(s . N)/(e . N) along the ray e, so d changes by
+        # g(s) = (s . N)/(e . N); N is interpolated from the facet's vertex normals so that g is
+        # continuous across facet edges (facet normals would jump there, and so would loads).
+        ray_f = self._normals[idx] @ R
+        rel = origins + t[:, None] * ray_f - self._tri_v0[tri]
+        gram_inv, edges = self._tri_gram_inv[tri], self._tri_e[tri]
+        uv = np.einsum("kab,kb->ka", gram_inv, np.einsum("kaj,kj->ka", edges, rel))
+        vn = self._vert_n[self._faces[tri]]  # (k, 3, 3)
+        nf = vn[:, 0] + uv[:, :1] * (vn[:, 1] - vn[:, 0]) + uv[:, 1:] * (vn[:, 2] - vn[:, 0])
+        dn = vn[:, 1:] - vn[:, :1]  # (k, 2, 3): dN per unit barycentric u, v
+        e_n = np.einsum("ij,ij->i", ray_f, nf)
+        ok = ~back & (e_n < 0)
+        inv = np.where(ok, 1.0 / np.where(ok, e_n, -1.0), 0.0)
+        d_mean = d + np.where(ok, self._insert_curv[idx], 0.0)
+        half = []
+        for h in (self._half_a[idx] @ R, self._half_b[idx] @ R):
+            g = np.einsum("ij,ij->i", h, nf) * inv
+            # curvature: d(xi h) ~ d_c + xi g + xi^2 g'/2, g' the change of g along h; its
+            # element mean (+g'/6 per edge pair) corrects the centre value
+            dN = np.einsum("ka,kaj->kj", np.einsum("kab,kb->ka", gram_inv, np.einsum("kaj,kj->ka", edges, h)), dn)
+            g1 = (np.einsum("ij,ij->i", h, dN) - g * np.einsum("ij,ij->i", ray_f, dN)) * inv
+            d_mean += np.where(ok, g1 / 6.0, 0.0)
+            half.append(g)
+        a, b = half
+        keep = d_mean > -(np.abs(a) + np.abs(b))
+        return idx[keep], d[keep], d_mean[keep], a[keep], b[keep], int(np.count_nonzero(back))
 
     def _pressures(self, d, a, b):
-        """Element pressures (k,) MPa from centre penetrations and their half-ranges (mm)."""
+        """Element pressures (k,) MPa from (element-mean) penetrations and half-ranges (mm)."""
         if not self._linear_quadrature:
             return pressure_mpa(d, self._K, self.params.thickness_mm, self.params.law)
         return element_pressure_mpa(d, a, b, self._K, self.params.thickness_mm, self.params.law)
@@ -304,10 +355,10 @@ class EFContactModel:
         """Loads (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N mm] of the insert on the femur at ``pose``
         (6,) [xt, yt, zt mm, xr, yr, zr deg]; insert frame, torque about the insert origin.
         Raises :class:`kneesim.geometry.pose.PoseError` for a bad pose."""
-        idx, d, a, b, _ = self._penetrations(pose)
+        idx, _, d_mean, a, b, _ = self._penetrations(pose)
         if idx.size == 0:
             return np.zeros(6)
-        return self._pressures(d, a, b) @ self._unit_loads[idx]
+        return self._pressures(d_mean, a, b) @ self._unit_loads[idx]
 
     def max_penetration_ratio(self, pose) -> float:
         """Largest element penetration over layer thickness, d / h (-), at ``pose`` (6,) [mm, deg].
@@ -322,14 +373,14 @@ class EFContactModel:
     def evaluate(self, pose) -> ContactState:
         """Full :class:`ContactState` at ``pose`` (6,) [mm, deg]: loads, pressure map,
         penetrations, per-compartment loads and layer-overrun diagnostics."""
-        idx, d, a, b, n_back = self._penetrations(pose)
+        idx, d, d_mean, a, b, n_back = self._penetrations(pose)
         n = self.n_elements
         pressure = np.zeros(n)
         penetration = np.zeros(n)
         comp = np.zeros((2, 6))
         total = np.zeros(6)
         if idx.size:
-            p = self._pressures(d, a, b)
+            p = self._pressures(d_mean, a, b)
             pressure[idx] = p
             penetration[idx] = np.maximum(d, 0.0)
             unit = self._unit_loads[idx]
