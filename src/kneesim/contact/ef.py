@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
+from numba import njit
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
@@ -48,6 +49,12 @@ from kneesim.geometry.pose import pose_to_transform
 
 
 QUADRATURES = ("linear", "centre")
+# Linear quadrature: rays run REACH_SLOPE x (element half-diagonal) past L, so an element whose
+# centre is clear is still found while a corner touches, where the femur's slope relative to the
+# element is below it. Steeper, an element enters with a small jump (~ REACH_SLOPE x edge / 8
+# of mean penetration). Every extra hit costs ray time, and conforming inserts have wide bands of
+# near-contact, hence not larger.
+REACH_SLOPE = 0.25
 
 
 @dataclass(frozen=True)
@@ -205,6 +212,109 @@ def _element_half_edges(grid: ElementGrid) -> tuple[np.ndarray, np.ndarray, np.n
     return ha, hb, corr
 
 
+@njit(cache=True)
+def _linear_hits(R, q, idx, tri, origins, normals, half_a, half_b, insert_curv, tri_v0, tri_n, tri_e,
+                 tri_gram_inv, vert_n, faces, L, keep, d, d_mean, a, b):
+    """Per hit ray k (element ``idx[k]``, femoral facet ``tri[k]``): centre penetration d, its
+    element mean d_mean and its half-ranges a, b (mm). The elements that may touch
+    (``d_mean > -(|a| + |b|)``) are written, in order, to the front of the (k,) outputs, with
+    their element in ``keep``. Returns (how many were written, how many rays met the surface
+    from behind: d = L, no slope).
+
+    Inputs as in :class:`EFContactModel` (insert frame element data, shifted femoral frame facet
+    data, float64); ``R``, ``q``: the pose's rotation and the shifted translation. A compiled
+    loop because it is ~40 small vector operations on a few hundred hits, which numpy would
+    spend ~1 ms on in call overhead alone.
+
+    Moving the ray origin by s in the element plane moves the hit by about -(s . N)/(e . N)
+    along the ray e (N: the femoral normal there, interpolated from the facet's vertex normals
+    so that it is continuous across facet edges), so d changes by g(s) = (s . N)/(e . N); to
+    second order d(xi s) = d_c + xi g + xi^2 g'/2 with g' the change of g along s, whose element
+    mean (g'/6 per edge pair) plus the insert's own curvature term gives d_mean.
+    """
+    n_back = 0
+    n_out = 0
+    o = np.empty(3)
+    e = np.empty(3)
+    hf = np.empty(3)
+    nf = np.empty(3)
+    dn = np.empty(3)
+    for kk in range(idx.shape[0]):
+        i, f = idx[kk], tri[kk]
+        k = n_out  # write position; advanced only if the element may touch
+        for j in range(3):
+            o[j] = 0.0
+            e[j] = 0.0
+            for m in range(3):
+                o[j] += (origins[i, m] - q[m]) * R[m, j]
+                e[j] += normals[i, m] * R[m, j]
+        denom = e[0] * tri_n[f, 0] + e[1] * tri_n[f, 1] + e[2] * tri_n[f, 2]
+        a[k] = 0.0
+        b[k] = 0.0
+        if denom >= 0.0:  # ray meets the surface from inside the femur: deeper than L
+            d[k] = L
+            d_mean[k] = L
+            keep[k] = i
+            n_out += 1
+            n_back += 1
+            continue
+        t = 0.0
+        for j in range(3):
+            t += (tri_v0[f, j] - o[j]) * tri_n[f, j]
+        t /= denom
+        d[k] = min(L - t, L)
+        r1 = 0.0
+        r2 = 0.0
+        for j in range(3):
+            rel = o[j] + t * e[j] - tri_v0[f, j]
+            r1 += tri_e[f, 0, j] * rel
+            r2 += tri_e[f, 1, j] * rel
+        u = tri_gram_inv[f, 0, 0] * r1 + tri_gram_inv[f, 0, 1] * r2
+        v = tri_gram_inv[f, 1, 0] * r1 + tri_gram_inv[f, 1, 1] * r2
+        v0, v1, v2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        e_n = 0.0
+        for j in range(3):
+            nf[j] = vert_n[v0, j] + u * (vert_n[v1, j] - vert_n[v0, j]) + v * (vert_n[v2, j] - vert_n[v0, j])
+            e_n += e[j] * nf[j]
+        d_mean[k] = d[k]
+        if e_n >= 0.0:  # interpolated normal faces away: no usable slope, centre value
+            if d[k] > 0.0:
+                keep[k] = i
+                n_out += 1
+            continue
+        dm = d[k] + insert_curv[i]
+        for which in range(2):
+            h = half_a if which == 0 else half_b
+            for j in range(3):
+                hf[j] = h[i, 0] * R[0, j] + h[i, 1] * R[1, j] + h[i, 2] * R[2, j]
+            s1 = 0.0
+            s2 = 0.0
+            g = 0.0
+            for j in range(3):
+                s1 += tri_e[f, 0, j] * hf[j]
+                s2 += tri_e[f, 1, j] * hf[j]
+                g += hf[j] * nf[j]
+            g /= e_n
+            du = tri_gram_inv[f, 0, 0] * s1 + tri_gram_inv[f, 0, 1] * s2
+            dv = tri_gram_inv[f, 1, 0] * s1 + tri_gram_inv[f, 1, 1] * s2
+            h_dn = 0.0
+            e_dn = 0.0
+            for j in range(3):
+                dn[j] = du * (vert_n[v1, j] - vert_n[v0, j]) + dv * (vert_n[v2, j] - vert_n[v0, j])
+                h_dn += hf[j] * dn[j]
+                e_dn += e[j] * dn[j]
+            dm += (h_dn - g * e_dn) / e_n / 6.0
+            if which == 0:
+                a[k] = g
+            else:
+                b[k] = g
+        d_mean[k] = dm
+        if dm > -(abs(a[k]) + abs(b[k])):
+            keep[k] = i
+            n_out += 1
+    return n_out, n_back
+
+
 class EFContactModel:
     """Elastic-foundation contact between a rigid femoral mesh and an EF layer on the insert.
 
@@ -257,7 +367,7 @@ class EFContactModel:
         self._tri_e = np.stack([e1, e2], axis=1)  # (m, 2, 3) mm
         self._tri_gram_inv = np.stack([d11, -d01, -d01, d00], axis=1).reshape(-1, 2, 2) / det[:, None, None]
         self._vert_n = np.asarray(femoral.vertex_normals, dtype=float)
-        self._faces = np.asarray(femoral.faces)
+        self._faces = np.ascontiguousarray(femoral.faces, dtype=np.int64)
         self._scene = rtcore_scene.EmbreeScene()
         TriangleMesh(
             scene=self._scene,
@@ -268,8 +378,8 @@ class EFContactModel:
         if self._linear_quadrature:
             self._half_a, self._half_b, self._insert_curv = _element_half_edges(grid)
             # Rays run a little past L, so that elements whose centre is clear but whose corner
-            # touches are found: up to a femoral slope of 1 (45 deg) relative to the element.
-            reach = np.linalg.norm(self._half_a, axis=1) + np.linalg.norm(self._half_b, axis=1)
+            # touches are found, up to a relative slope of REACH_SLOPE (see there).
+            reach = REACH_SLOPE * (np.linalg.norm(self._half_a, axis=1) + np.linalg.norm(self._half_b, axis=1))
             self._tfar = (self._L + reach).astype(np.float32)
         else:
             self._tfar = np.full(grid.n_elements, self._L, dtype=np.float32)
@@ -306,44 +416,22 @@ class EFContactModel:
             z = np.zeros(0)
             return idx, z, z, z, z, 0
         tri = tri[idx]
+        if self._linear_quadrature:
+            d, d_mean, a, b = (np.empty(idx.size) for _ in range(4))
+            keep = np.empty(idx.size, dtype=np.int64)
+            n, n_back = _linear_hits(R, q, idx, tri, self._origins, self._normals, self._half_a, self._half_b,
+                                     self._insert_curv, self._tri_v0, self._tri_n, self._tri_e, self._tri_gram_inv,
+                                     self._vert_n, self._faces, self._L, keep, d, d_mean, a, b)
+            return keep[:n], d[:n], d_mean[:n], a[:n], b[:n], n_back
         fn = self._tri_n[tri]
         origins = (self._origins[idx] - q) @ R  # float64, shifted femoral frame
         denom = np.einsum("ij,ij->i", self._normals[idx] @ R, fn)
-        denom_safe = np.where(denom == 0, -1.0, denom)
-        t = np.einsum("ij,ij->i", self._tri_v0[tri] - origins, fn) / denom_safe
+        t = np.einsum("ij,ij->i", self._tri_v0[tri] - origins, fn) / np.where(denom == 0, -1.0, denom)
         back = denom >= 0  # ray meets the surface from inside the femur: deeper than L
         d = np.where(back, self._L, np.minimum(self._L - t, self._L))
-        if not self._linear_quadrature:
-            keep = d > 0
-            z = np.zeros(int(np.count_nonzero(keep)))
-            return idx[keep], d[keep], d[keep], z, z, int(np.count_nonzero(back))
-        # Moving the ray origin by s in the element plane moves the hit on the femoral surface
-        # (normal N there) by about -(s . N)/(e . N) along the ray e, so d changes by
-        # g(s) = (s . N)/(e . N); N is interpolated from the facet's vertex normals so that g is
-        # continuous across facet edges (facet normals would jump there, and so would loads).
-        ray_f = self._normals[idx] @ R
-        rel = origins + t[:, None] * ray_f - self._tri_v0[tri]
-        gram_inv, edges = self._tri_gram_inv[tri], self._tri_e[tri]
-        uv = np.einsum("kab,kb->ka", gram_inv, np.einsum("kaj,kj->ka", edges, rel))
-        vn = self._vert_n[self._faces[tri]]  # (k, 3, 3)
-        nf = vn[:, 0] + uv[:, :1] * (vn[:, 1] - vn[:, 0]) + uv[:, 1:] * (vn[:, 2] - vn[:, 0])
-        dn = vn[:, 1:] - vn[:, :1]  # (k, 2, 3): dN per unit barycentric u, v
-        e_n = np.einsum("ij,ij->i", ray_f, nf)
-        ok = ~back & (e_n < 0)
-        inv = np.where(ok, 1.0 / np.where(ok, e_n, -1.0), 0.0)
-        d_mean = d + np.where(ok, self._insert_curv[idx], 0.0)
-        half = []
-        for h in (self._half_a[idx] @ R, self._half_b[idx] @ R):
-            g = np.einsum("ij,ij->i", h, nf) * inv
-            # curvature: d(xi h) ~ d_c + xi g + xi^2 g'/2, g' the change of g along h; its
-            # element mean (+g'/6 per edge pair) corrects the centre value
-            dN = np.einsum("ka,kaj->kj", np.einsum("kab,kb->ka", gram_inv, np.einsum("kaj,kj->ka", edges, h)), dn)
-            g1 = (np.einsum("ij,ij->i", h, dN) - g * np.einsum("ij,ij->i", ray_f, dN)) * inv
-            d_mean += np.where(ok, g1 / 6.0, 0.0)
-            half.append(g)
-        a, b = half
-        keep = d_mean > -(np.abs(a) + np.abs(b))
-        return idx[keep], d[keep], d_mean[keep], a[keep], b[keep], int(np.count_nonzero(back))
+        keep = d > 0
+        z = np.zeros(int(np.count_nonzero(keep)))
+        return idx[keep], d[keep], d[keep], z, z, int(np.count_nonzero(back))
 
     def _pressures(self, d, a, b):
         """Element pressures (k,) MPa from (element-mean) penetrations and half-ranges (mm)."""

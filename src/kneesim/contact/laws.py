@@ -23,6 +23,7 @@ See docs/contact.md for the sources and what could not be verified.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 UHMWPE_MODULUS_MPA = 463.0
 UHMWPE_POISSON = 0.46
@@ -71,36 +72,50 @@ def pressure_mpa(penetration_mm, K_mpa: float, thickness_mm: float, law: str = "
     return -K_mpa * np.log1p(-np.minimum(ratio, MAX_STRAIN_RATIO))
 
 
-def _penetration_moments(d_c, a, b):
-    """Means of ``d+`` and ``(d+)^2`` (mm, mm^2) over an element on which the penetration varies
-    linearly, ``d = d_c + xi a + zeta b`` with ``xi, zeta`` uniform on [-1, 1].
+@njit(cache=True)
+def _moments_into(d_c, a_in, b_in, m1, m2):
+    """Means of ``d+`` and ``(d+)^2`` (mm, mm^2) over each element on which the penetration
+    varies linearly, ``d = d_c + xi a + zeta b`` with ``xi, zeta`` uniform on [-1, 1]; written
+    into m1, m2 (k,). A compiled loop: a few hundred elements per call, where numpy's per-call
+    overhead would dominate.
 
-    d_c, a, b: (k,) mm (centre penetration, half-ranges along the element's two edges).
-    Closed forms (written by hand: no library integrates a clipped linear field): fully in
-    contact ``E[d] = d_c``, ``E[d^2] = d_c^2 + (a^2 + b^2)/3``; partly in contact, the 2-D
-    divided difference of the twice-integrated ``(u+)^k`` over the four corners, or the 1-D one
-    when one half-range is negligible (the 2-D form would cancel catastrophically).
+    Closed forms (by hand: no library integrates a clipped linear field): fully in contact
+    ``E[d] = d_c``, ``E[d^2] = d_c^2 + (a^2 + b^2)/3``; partly in contact, the 2-D divided
+    difference of the twice-integrated ``(u+)^k`` over the four corners, or the 1-D one when
+    one half-range is negligible (the 2-D form would cancel catastrophically; the neglected
+    smoothing is ~ (b/a)^2 < 1e-10 relative).
     """
-    d_c = np.asarray(d_c, dtype=float)
-    a, b = np.abs(np.asarray(a, dtype=float)), np.abs(np.asarray(b, dtype=float))
-    a, b = np.maximum(a, b), np.minimum(a, b)  # a >= b
-    m1 = np.maximum(d_c, 0.0)
-    m2 = m1 * m1 + (a * a + b * b) / 3.0 * (d_c >= a + b)
-    part = np.flatnonzero(np.abs(d_c) < a + b)
-    if part.size == 0:
-        return m1, m2
-    c, pa, pb = d_c[part], a[part], b[part]
-    flat = pb < 1e-5 * pa  # 1-D: the neglected b smoothing is ~ (b/a)^2 relative, < 1e-10
-    pb_safe = np.where(flat, 1.0, pb)
-    pos = lambda u: np.maximum(u, 0.0)  # noqa: E731
-    corners = (c + pa + pb, c + pa - pb, c - pa + pb, c - pa - pb)
-    sign = (1.0, -1.0, -1.0, 1.0)
-    two1 = sum(s * pos(u) ** 3 for s, u in zip(sign, corners)) / (24.0 * pa * pb_safe)
-    two2 = sum(s * pos(u) ** 4 for s, u in zip(sign, corners)) / (48.0 * pa * pb_safe)
-    one1 = (pos(c + pa) ** 2 - pos(c - pa) ** 2) / (4.0 * pa)
-    one2 = (pos(c + pa) ** 3 - pos(c - pa) ** 3) / (6.0 * pa)
-    m1[part] = np.where(flat, one1, two1)
-    m2[part] = np.where(flat, one2, two2)
+    for k in range(d_c.shape[0]):
+        c = d_c[k]
+        a, b = abs(a_in[k]), abs(b_in[k])
+        if b > a:
+            a, b = b, a
+        if c >= a + b:
+            m1[k] = c
+            m2[k] = c * c + (a * a + b * b) / 3.0
+        elif c <= -(a + b):
+            m1[k] = 0.0
+            m2[k] = 0.0
+        elif b < 1e-5 * a:
+            hi, lo = c + a, max(c - a, 0.0)
+            m1[k] = (hi * hi - lo * lo) / (4.0 * a)
+            m2[k] = (hi * hi * hi - lo * lo * lo) / (6.0 * a)
+        else:
+            s1 = 0.0
+            s2 = 0.0
+            for u, sign in ((c + a + b, 1.0), (c + a - b, -1.0), (c - a + b, -1.0), (c - a - b, 1.0)):
+                if u > 0.0:
+                    s1 += sign * u * u * u
+                    s2 += sign * u * u * u * u
+            m1[k] = s1 / (24.0 * a * b)
+            m2[k] = s2 / (48.0 * a * b)
+
+
+def _penetration_moments(d_c, a, b):
+    """(E[d+], E[(d+)^2]) (k,) mm, mm^2 of :func:`_moments_into` as new arrays."""
+    d_c = np.ascontiguousarray(d_c, dtype=float)
+    m1, m2 = np.empty_like(d_c), np.empty_like(d_c)
+    _moments_into(d_c, np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(b, dtype=float), m1, m2)
     return m1, m2
 
 
