@@ -6,7 +6,11 @@ penetration ``d_i`` is measured along its normal into the rigid femoral surface 
 ray starts at ``c_i - L n_i`` (``L`` = look-back distance, default the layer thickness ``h``) and
 runs along ``+n_i``; its first hit on the femoral mesh at distance ``t`` gives ``d_i = L - t``
 (``t > L``, or no hit: the femur is clear of that element). Pressure ``p_i`` follows from a law in
-:mod:`kneesim.contact.laws`, and acts along the element normal on the femur: ``F_i = p_i A_i n_i``
+:mod:`kneesim.contact.laws` - by default integrated over the element (``quadrature="linear"``:
+the penetration varies linearly across it, with the slope from the femoral surface normal at the
+hit and a curvature correction from both surfaces; see :func:`_linear_hits`, docs/contact.md),
+or taken at its centre (``quadrature="centre"``) - and acts along the element normal on the
+femur: ``F_i = p_i A_i n_i``
 (N), so compressive contact on a flat insert (``n = +y``) gives ``Fy > 0``. Torques are taken about
 the insert-frame origin, ``T = sum c_i x F_i`` (N mm). The physical contact point is
 ``c_i - d_i n_i`` (on the femoral surface), but that differs from ``c_i`` only along ``F_i``, so
@@ -107,7 +111,8 @@ class ContactState:
     """Everything the EF model computes at one pose (insert frame, mm, N, N mm, MPa).
 
     loads: (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N mm], insert on femur, torque about insert origin.
-    pressure_mpa: (n,) element pressures. penetration_mm: (n,) element penetrations (0 if clear).
+    pressure_mpa: (n,) element pressures (the element mean for the linear quadrature).
+    penetration_mm: (n,) element centre penetrations (0 if clear).
     n_in_contact: elements with p > 0. max_pressure_mpa: largest element pressure.
     compartment_loads: (2, 6) loads carried by the medial (row 0) and lateral (row 1) elements;
     they sum to ``loads``.
