@@ -672,13 +672,40 @@ def record_scratch_size(record: np.ndarray) -> int:
 
 
 @njit(cache=True, fastmath=_FASTMATH)
+def _distance_term(code, h):
+    """One input's share of the correlation argument: |h| (exponential) or h^2."""
+    return abs(h) if code == 1 else h * h
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _correlation_value(code, s):
+    """R from the argument s = sum_j _distance_term(w_j u_j - ut[j, i]) (record layout: the
+    constants are in w, so gaussian/exponential are exp(-s) and matern52 has q = sqrt(5) r)."""
+    if code == 2:
+        q = math.sqrt(s)
+        return (1.0 + q + s * (1.0 / 3.0)) * _expneg(q)
+    return _expneg(s)
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _argument6(code, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i):
+    """Correlation argument of point i for d = 6: sum_j _distance_term(u_j - r_j[i])."""
+    return (_distance_term(code, u0 - r0[i]) + _distance_term(code, u1 - r1[i])
+            + _distance_term(code, u2 - r2[i]) + _distance_term(code, u3 - r3[i])
+            + _distance_term(code, u4 - r4[i]) + _distance_term(code, u5 - r5[i]))
+
+
+@njit(cache=True, fastmath=_FASTMATH)
 def predict_record(x, rec, scratch):
     """Prediction (output units) of one packed model (``pack_kriging``) at x (d,) in input units.
 
     rec: the model's record (a slice of a larger array is fine); scratch: >= n + p + d float64,
     overwritten. Allocates nothing, so it can run inside a numba cfunc on raw-pointer arrays.
-    The distance loop runs once per input over all points (contiguous rows of ut) and the
-    exp loop once, so that LLVM vectorises both."""
+    For d = 6 (every kneesim surrogate) one fused pass over the points forms the distance, the
+    exp and the weighted sum, with no s array written and re-read (1.02 vs 1.19 us per output,
+    6.4 vs 7.5 us per surrogate_loads_packed, n = 622, benchmarks/bench_kriging.py); other d
+    accumulate s one input at a time over contiguous rows of ut, then one pass of exp. Both
+    forms vectorise and share _distance_term / _correlation_value / _expneg."""
     code = int(rec[0])
     d = int(rec[1])
     n = int(rec[2])
@@ -692,38 +719,53 @@ def predict_record(x, rec, scratch):
     o += 3 * p
     ut = rec[o : o + d * n]
     alpha = rec[o + d * n : o + d * n + n]
-    s = scratch[:n]  # correlation argument
+    s = scratch[:n]  # correlation argument (general d only)
     basis = scratch[n : n + p]
-    c = scratch[n + p : n + p + d]
+    c = scratch[n + p : n + p + d]  # first the scaled point u, then the centred 2u - 1
     for j in range(d):
-        c[j] = 2.0 * ((x[j] - lower[j]) * inv_range[j]) - 1.0
+        c[j] = (x[j] - lower[j]) * inv_range[j]
+    acc = 0.0
+    # One loop per correlation code (the branch outside the loops: LLVM did not unswitch it, and
+    # with it inside, nothing vectorised: 5.2 vs 1.2 us per output); within each branch code is
+    # known, so the helpers fold to one formula.
+    if d == 6:
+        u0, u1, u2, u3, u4, u5 = c[0] * w[0], c[1] * w[1], c[2] * w[2], c[3] * w[3], c[4] * w[4], c[5] * w[5]
+        r0, r1, r2 = ut[0:n], ut[n : 2 * n], ut[2 * n : 3 * n]
+        r3, r4, r5 = ut[3 * n : 4 * n], ut[4 * n : 5 * n], ut[5 * n : 6 * n]
+        if code == 0:
+            for i in range(n):
+                acc += alpha[i] * _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+        elif code == 1:
+            for i in range(n):
+                acc += alpha[i] * _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+        else:
+            for i in range(n):
+                acc += alpha[i] * _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+    else:
+        for i in range(n):
+            s[i] = 0.0
+        for j in range(d):
+            uw = c[j] * w[j]
+            row = ut[j * n : (j + 1) * n]
+            if code == 1:
+                for i in range(n):
+                    s[i] += _distance_term(1, uw - row[i])
+            else:
+                for i in range(n):
+                    s[i] += _distance_term(0, uw - row[i])
+        if code == 2:
+            for i in range(n):
+                acc += alpha[i] * _correlation_value(2, s[i])
+        else:
+            for i in range(n):
+                acc += alpha[i] * _correlation_value(0, s[i])
+    for j in range(d):
+        c[j] = 2.0 * c[j] - 1.0
     basis[0] = 1.0
-    acc = beta[0]
+    acc += beta[0]
     for m in range(1, p):
         basis[m] = basis[int(parent[m])] * c[int(var[m])]
         acc += beta[m] * basis[m]
-    for i in range(n):
-        s[i] = 0.0
-    for j in range(d):
-        uw = (x[j] - lower[j]) * inv_range[j] * w[j]
-        row = ut[j * n : (j + 1) * n]
-        if code == 1:
-            for i in range(n):
-                s[i] += abs(uw - row[i])
-        else:
-            for i in range(n):
-                h = uw - row[i]
-                s[i] += h * h
-    if code == 2:
-        for i in range(n):
-            q = math.sqrt(s[i])  # sqrt(5) r
-            acc += alpha[i] * ((1.0 + q + s[i] * (1.0 / 3.0)) * _expneg(q))
-    elif code == 1:
-        for i in range(n):
-            acc += alpha[i] * _expneg(s[i])
-    else:
-        for i in range(n):
-            acc += alpha[i] * _expneg(s[i])
     return acc
 
 
