@@ -340,7 +340,6 @@ class EFContactModel:
         self._L = params.lookback
         centers = np.ascontiguousarray(grid.centers, dtype=float)
         normals = np.ascontiguousarray(grid.normals, dtype=float)
-        self._centers = centers
         self._normals = normals
         self._areas = np.ascontiguousarray(grid.areas, dtype=float)
         self._medial = np.asarray(grid.compartment) == MEDIAL
@@ -358,14 +357,14 @@ class EFContactModel:
         self._shift = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
         tris = np.asarray(femoral.triangles, dtype=float)
         self._tri_v0 = tris[:, 0, :] - self._shift  # (m, 3) float64, shifted femoral frame
-        fn = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+        fn = np.cross(e1, e2)
         fn_len = np.linalg.norm(fn, axis=1)
         fn_len[fn_len == 0] = 1.0
         self._tri_n = fn / fn_len[:, None]
         # Barycentric data of each facet (hit point -> weights of its vertex normals), for the
         # penetration slope of the linear quadrature: interpolated normals make the slope
         # continuous across facet edges (facet normals would jump there, and so would loads).
-        e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
         d00, d01, d11 = (np.einsum("ij,ij->i", u, v) for u, v in ((e1, e1), (e1, e2), (e2, e2)))
         det = d00 * d11 - d01 * d01
         det[det == 0] = 1.0
