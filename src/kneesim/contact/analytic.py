@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from kneesim.contact.laws import foundation_modulus_mpa
 from kneesim.geometry.pose import pose_rotation, validate_pose
 
 
@@ -65,9 +66,7 @@ class TwoSphereFoundation:
     @property
     def stiffness_n_per_mm3(self) -> float:
         """k = K / h (N/mm^3)."""
-        nu = self.poisson
-        K = (1.0 - nu) * self.modulus_mpa / ((1.0 + nu) * (1.0 - 2.0 * nu))
-        return K / self.thickness_mm
+        return foundation_modulus_mpa(self.modulus_mpa, self.poisson) / self.thickness_mm
 
     def sphere_force(self, depth_mm) -> np.ndarray:
         """Normal force (N) of one sphere pressed ``depth_mm`` (any shape) into the layer:
