@@ -56,18 +56,13 @@ def parse_pose(text: str) -> np.ndarray:
 def run(args) -> int:
     from kneesim.cli.main import CliError
     from kneesim.contact.spec import build_contact_model
-    from kneesim.geometry.pose import PoseError
 
     pose = parse_pose(args.pose)
     spec = contact_spec_from_args(args)
     try:
-        from kneesim.geometry.mesh_io import MeshError
-    except ImportError:  # geometry not built yet: no mesh errors to translate
-        MeshError = ValueError
-    try:
         model = build_contact_model(spec)
         state = model.evaluate(pose)
-    except (MeshError, PoseError, ValueError, OSError) as exc:
+    except (ValueError, OSError) as exc:  # MeshError, PoseError, SeatingError are ValueErrors
         raise CliError(str(exc)) from exc
     out = dict(zip(LOAD_COLUMNS, (float(v) for v in state.loads)))
     out.update(
