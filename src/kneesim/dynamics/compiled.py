@@ -16,7 +16,10 @@ Two right-hand sides share :func:`accelerations_core` (the only copy of the dyna
   parts run through numba dispatch and only ``model.loads(pose)`` is Python.
 
 Contact loads depend on (t, q) only, so both cache the last pose's loads in the data array:
-the velocity columns of the finite-difference Jacobian then cost no contact evaluation.
+the velocity columns of the finite-difference Jacobian then cost no contact evaluation. The
+per-call work vectors (profile inputs, pose, loads, applied, forcing) live in a scratch block of
+the same array; only the 5x5 mass matrix and its pivots are allocated per call (a 2-D view of
+the block is typed A-layout by numba and costs more than the allocation).
 
 Layout of the data array (float64; offsets are stored in the header, read them, never assume):
 
@@ -34,6 +37,7 @@ slot / block            content
 ``H_CONTACT_LEN``       its length
 ``H_CACHE``             offset of [valid flag, t, pose (6), loads (6)]
 ``H_COUNT``             offset of [contact evaluations, out-of-box queries, failed queries]
+``H_SCRATCH``           offset of the scratch block (:data:`SCRATCH_LEN`; written by every call)
 ======================  =====================================================================
 """
 
@@ -49,12 +53,15 @@ from numba import carray, cfunc, njit
 from kneesim.dynamics.generated import eom
 from kneesim.dynamics.radau import RHS_SIG, lu_factor, lu_solve
 
-LAYOUT_VERSION = 1.0
+LAYOUT_VERSION = 2.0
 (H_LEN, H_VERSION, H_PARAMS, H_RESTRAINT, H_PROFILE, H_CONTACT, H_CONTACT_LEN, H_CACHE,
- H_COUNT) = range(9)
+ H_COUNT, H_SCRATCH) = range(10)
 HEADER = 16
 N_STATE = 10
 C_EVALS, C_OUT_OF_BOX, C_FAILED = range(3)
+# scratch block: profile inputs (6), pose (6), contact loads (6), applied (3), forcing (5)
+S_INPUTS, S_POSE, S_LOADS, S_APPLIED, S_FORCING = 0, 6, 12, 18, 21
+SCRATCH_LEN = 26
 
 _mass_matrix_into = njit(cache=True)(eom.mass_matrix_into)
 _forcing_into = njit(cache=True)(eom.forcing_into)
@@ -78,7 +85,7 @@ def pack_run(profile, machine, restraint, contact_data=None) -> np.ndarray:
                     dtype=float)
     prof = np.concatenate([[float(profile.period_s), float(knots.size)], knots, coef.ravel()])
     contact = np.zeros(0) if contact_data is None else np.asarray(contact_data, dtype=np.float64).ravel()
-    blocks = [params, rest, prof, contact, np.zeros(14), np.zeros(3)]
+    blocks = [params, rest, prof, contact, np.zeros(14), np.zeros(3), np.zeros(SCRATCH_LEN)]
     header = np.zeros(HEADER)
     offsets, pos = [], HEADER
     for b in blocks:
@@ -87,7 +94,7 @@ def pack_run(profile, machine, restraint, contact_data=None) -> np.ndarray:
     header[H_LEN], header[H_VERSION] = pos, LAYOUT_VERSION
     header[H_PARAMS], header[H_RESTRAINT], header[H_PROFILE] = offsets[:3]
     header[H_CONTACT], header[H_CONTACT_LEN] = offsets[3], contact.size
-    header[H_CACHE], header[H_COUNT] = offsets[4], offsets[5]
+    header[H_CACHE], header[H_COUNT], header[H_SCRATCH] = offsets[4], offsets[5], offsets[6]
     return np.concatenate([header, *blocks])
 
 
@@ -154,12 +161,18 @@ def relative_pose_into(q, theta, pose):
 
 
 @njit(cache=True)
-def contact_pose(t, y, data, pose):
-    """Relative pose (6,) of state ``y`` at ``t`` into ``pose``; True when it differs from the
-    cached pose (the caller must then evaluate the contact and :func:`store_loads`)."""
-    inp = np.empty(6)
-    profile_inputs(t, data, inp)
-    relative_pose_into(y, inp[0], pose)
+def scratch(data, offset, n):
+    """View (n,) of the scratch block at ``offset`` (one of the ``S_*`` constants)."""
+    o = int(data[H_SCRATCH]) + offset
+    return data[o:o + n]
+
+
+@njit(cache=True)
+def contact_pose(theta, y, data, pose):
+    """Relative pose (6,) of state ``y`` at flexion ``theta`` rad into ``pose``; True when it
+    differs from the cached pose (the caller must then evaluate the contact and
+    :func:`store_loads`)."""
+    relative_pose_into(y, theta, pose)
     o = int(data[H_CACHE])
     if data[o] == 0.0:
         return True
@@ -192,19 +205,26 @@ def cached_loads(data):
 def accelerations_core(t, y, loads, data, dy):
     """``dy/dt`` (10,) of the simulator at ``t`` s, state ``y`` (10,), contact ``loads`` (6,),
     into ``dy``: [u, M^-1 f] with the profile, restraints and machine parameters of ``data``."""
-    inp = np.empty(6)
+    inp = scratch(data, S_INPUTS, 6)
     profile_inputs(t, data, inp)
+    accelerations_from_inputs(inp, y, loads, data, dy)
+
+
+@njit(cache=True)
+def accelerations_from_inputs(inp, y, loads, data, dy):
+    """:func:`accelerations_core` with the profile inputs ``inp`` (6,) of ``t`` already
+    evaluated (:func:`profile_inputs`); the right-hand sides need them for the pose too."""
     q = y[:5]
     u = y[5:]
     f_ap, t_ie = restraint_loads(q, data)
-    applied = np.empty(3)
+    applied = scratch(data, S_APPLIED, 3)
     applied[0] = inp[3]
     applied[1] = inp[4] + f_ap
     applied[2] = inp[5] + t_ie
     o = int(data[H_PARAMS])
     p = data[o:o + 20]
     M = np.empty((5, 5))
-    f = np.empty(5)
+    f = scratch(data, S_FORCING, 5)
     _mass_matrix_into(q, inp[0], p, M)
     _forcing_into(q, u, inp[0], inp[1], inp[2], loads, applied, p, f)
     piv = np.empty(5, dtype=np.int64)
@@ -229,16 +249,18 @@ def make_compiled_rhs(contact_loads):
         data = carray(dp, (n,))
         y = carray(yp, (N_STATE,))
         dy = carray(dyp, (N_STATE,))
-        pose = np.empty(6)
+        inp = scratch(data, S_INPUTS, 6)
+        profile_inputs(t, data, inp)
+        pose = scratch(data, S_POSE, 6)
         loads = cached_loads(data)
-        if contact_pose(t, y, data, pose):
+        if contact_pose(inp[0], y, data, pose):
             oc = int(data[H_CONTACT])
-            out = np.empty(6)
+            out = scratch(data, S_LOADS, 6)
             inside = contact_loads(pose, data[oc:oc + int(data[H_CONTACT_LEN])], out)
             store_loads(data, t, pose, out)
             if not inside:
                 data[int(data[H_COUNT]) + C_OUT_OF_BOX] += 1.0
-        accelerations_core(t, y, loads, data, dy)
+        accelerations_from_inputs(inp, y, loads, data, dy)
 
     return rhs
 
@@ -313,23 +335,25 @@ class PythonContactRHS:
         self._y = np.zeros(N_STATE)
         self._dy = np.zeros(N_STATE)
         self._pose = np.zeros(6)
+        self._inp = np.zeros(6)
         nbytes = 8 * N_STATE
         y_addr, dy_addr = self._y.ctypes.data, self._dy.ctypes.data
         memmove = ctypes.memmove
-        y_buf, dy_buf, pose_buf = self._y, self._dy, self._pose
+        y_buf, dy_buf, pose_buf, inp_buf = self._y, self._dy, self._pose, self._inp
         nan = math.nan
 
         def rhs(t, yp, dyp, dp):
             memmove(y_addr, yp, nbytes)
             try:
-                if self.error is None and contact_pose(t, y_buf, data, pose_buf):
-                    loads = np.asarray(model.loads(pose_buf.copy()), dtype=float)
-                    if loads.shape != (6,) or not np.all(np.isfinite(loads)):
-                        raise FloatingPointError(
-                            f"contact model returned loads {loads!r} at pose {np.round(pose_buf, 5)}")
-                    store_loads(data, t, pose_buf, loads)
                 if self.error is None:
-                    accelerations_core(t, y_buf, cached_loads(data), data, dy_buf)
+                    profile_inputs(t, data, inp_buf)
+                    if contact_pose(inp_buf[0], y_buf, data, pose_buf):
+                        loads = np.asarray(model.loads(pose_buf.copy()), dtype=float)
+                        if loads.shape != (6,) or not np.all(np.isfinite(loads)):
+                            raise FloatingPointError(
+                                f"contact model returned loads {loads!r} at pose {np.round(pose_buf, 5)}")
+                        store_loads(data, t, pose_buf, loads)
+                    accelerations_from_inputs(inp_buf, y_buf, cached_loads(data), data, dy_buf)
                 else:
                     dy_buf[:] = nan
             except BaseException as exc:  # noqa: BLE001 - must not cross the C boundary
