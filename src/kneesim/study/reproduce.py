@@ -82,17 +82,12 @@ def _mark_done(stage_dir: Path, key: str, extra: dict) -> None:
     tmp.replace(stage_dir / "stage.json")
 
 
-def _profile(settings: StudySettings):
-    from kneesim.dynamics.profile import builtin_profile, load_profile_csv
-
-    return load_profile_csv(settings.profile_csv) if settings.profile_csv else builtin_profile()
-
-
-def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, settings: StudySettings,
+def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, run: dict,
                       progress: bool, extra_summary: dict, reused: list):
-    """Run one simulation stage into ``stage_dir`` - or reuse its finished run - and return
-    (SimulationResult, summary dict). Surrogate query counts (from the compiled right-hand
-    side) go into the summary (the simulator warns about out-of-box queries once, at its end)."""
+    """Run one simulation stage (``run``: :func:`_simulation_run_kwargs`) into ``stage_dir`` - or
+    reuse its finished run - and return (SimulationResult, summary dict). Surrogate query counts
+    (from the compiled right-hand side) go into the summary (the simulator warns about out-of-box
+    queries once, at its end)."""
     from kneesim.dynamics.output import read_trajectory_csv, write_simulation_outputs
     from kneesim.dynamics.simulate import simulate
 
@@ -102,7 +97,7 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, sett
         reused.append(stage_dir.name)
         return read_trajectory_csv(traj, summ), json.loads(summ.read_text())
     _log(label, progress)
-    result = simulate(contact_model, progress=progress, **_simulation_run_kwargs(settings))
+    result = simulate(contact_model, progress=progress, **run)
     counts = {"out_of_box_queries": result.settings.get("surrogate_out_of_box"),
               "surrogate_queries": result.settings.get("surrogate_queries")}
     stage_dir.mkdir(parents=True, exist_ok=True)
@@ -114,13 +109,17 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, sett
 
 
 def _simulation_run_kwargs(settings: StudySettings) -> dict:
+    """Keyword arguments of :func:`kneesim.dynamics.simulate.simulate` for ``settings`` (the
+    load profile read here, once per study)."""
+    from kneesim.dynamics.profile import builtin_profile, load_profile_csv
     from kneesim.dynamics.restraints import restraint_by_name
 
-    return dict(profile=_profile(settings), restraint=restraint_by_name(settings.restraint),
+    profile = load_profile_csv(settings.profile_csv) if settings.profile_csv else builtin_profile()
+    return dict(profile=profile, restraint=restraint_by_name(settings.restraint),
                 cycles=settings.cycles, **settings.simulation)
 
 
-def repeated_cpu(models: dict, settings: StudySettings, repeats: int = TIMING_REPEATS) -> dict:
+def repeated_cpu(models: dict, run: dict, repeats: int = TIMING_REPEATS) -> dict:
     """Median CPU seconds (integration + output recording) of one simulation with each of
     ``models`` {name: ContactModel}, each timed over ``repeats`` runs in a row - as a sensitivity
     or optimisation study runs many simulations with one model - after the stages, so that both
@@ -128,10 +127,10 @@ def repeated_cpu(models: dict, settings: StudySettings, repeats: int = TIMING_RE
     surrogate simulation right after the build's minutes of full load took ~40 ms, in a block of
     runs ~28 ms; timed in turns with EF, whose meshes evict the surrogate's 0.2 MB of Kriging
     data from the caches, ~40 ms too.) The simulations are deterministic; only their time is
-    taken. Returns {name: {"median": s, "runs": [s, ...]}}."""
+    taken. ``run``: keyword arguments of :func:`kneesim.dynamics.simulate.simulate`
+    (:func:`_simulation_run_kwargs`). Returns {name: {"median": s, "runs": [s, ...]}}."""
     from kneesim.dynamics.simulate import simulate
 
-    run = _simulation_run_kwargs(settings)
     runs = {name: [simulate(model, progress=False, **run).cpu_s for _ in range(repeats)]
             for name, model in models.items()}
     return {name: {"median": float(np.median(v)), "runs": v} for name, v in runs.items()}
@@ -156,12 +155,13 @@ def reproduce(
     reused: list[str] = []
     t_start = time.perf_counter()
     ef_model = build_contact_model(settings.contact)
+    run = _simulation_run_kwargs(settings)
     summary_extra = {"contact": settings.contact.to_dict()}
 
     # 1. EF dynamic simulation (the baseline; it also defines the design space)
     ef_result, ef_summary = _simulation_stage(
         "stage 1/4 EF simulation", out_dir / "ef_simulation", settings.stage_key("ef_simulation"),
-        ef_model, settings, progress, {**summary_extra, "contact_model": "ef"}, reused)
+        ef_model, run, progress, {**summary_extra, "contact_model": "ef"}, reused)
 
     # 2. surrogate build
     model_dir, key = out_dir / "surrogate_model", settings.stage_key("surrogate_build")
@@ -183,21 +183,21 @@ def reproduce(
     # 3. surrogate dynamic simulation, same profile and solver settings
     sur_result, sur_summary = _simulation_stage(
         "stage 3/4 surrogate simulation", out_dir / "surrogate_simulation",
-        settings.stage_key("surrogate_simulation"), surrogate, settings, progress,
+        settings.stage_key("surrogate_simulation"), surrogate, run, progress,
         {**summary_extra, "contact_model": "surrogate"}, reused)
 
     # 4. comparison, report, figure
     _log("stage 4/4 comparison, report and figure", progress)
     errors = compare(ef_result, sur_result)
     _log(f"timing the EF and the surrogate simulation ({TIMING_REPEATS} runs each)", progress)
-    timing = repeated_cpu({"ef_simulation": ef_model, "surrogate_simulation": surrogate}, settings)
+    timing = repeated_cpu({"ef_simulation": ef_model, "surrogate_simulation": surrogate}, run)
     cpu = {
         "ef_simulation": timing["ef_simulation"]["median"],
         "surrogate_simulation": timing["surrogate_simulation"]["median"],
         "surrogate_build": float(build_report.get("build_s", float("nan"))),
     }
     speedup = cpu["ef_simulation"] / max(cpu["surrogate_simulation"], 1e-12)
-    period_s = float(_profile(settings).period_s)
+    period_s = float(run["profile"].period_s)
     peak = int(np.argmax(ef_result.applied[:, 0]))
     state = ef_model.evaluate(ef_result.pose[peak])
     plot_figure1(
