@@ -78,8 +78,8 @@ def _raster(mesh: trimesh.Trimesh, h: float, from_below: bool):
 
 
 def _lift_map(fem_cells, support, ins_raster, a_range, b_range, h, split):
-    """Lift (mm) needed at each lattice shift (a, b), and per-compartment lifts; NaN where the
-    femur's lowest region would not be over the insert or a compartment is not under it."""
+    """Lift (mm) needed at each lattice shift (a, b); NaN where the femur's lowest region would
+    not be over the insert or a compartment is not under it."""
     gi, gj, hf = fem_cells
     kx0, kz0, H = ins_raster
     nx, nz = H.shape
@@ -98,9 +98,7 @@ def _lift_map(fem_cells, support, ins_raster, a_range, b_range, h, split):
         for k, mask in ((MEDIAL, ~lateral), (LATERAL, lateral)):
             ck = np.where(mask & ~np.isnan(c), c, -np.inf).max(axis=0)
             per[k, ia] = np.where(ok & np.isfinite(ck), ck, np.nan)
-    lift = np.fmax(per[MEDIAL], per[LATERAL])
-    lift[np.isnan(per).any(axis=0)] = np.nan
-    return lift, per
+    return np.maximum(per[MEDIAL], per[LATERAL])  # NaN where either compartment is
 
 
 def seat_implant(
@@ -139,7 +137,7 @@ def seat_implant(
     b_range = np.arange(kz0 - gj[support].min(), kz0 + H.shape[1] - 1 - gj[support].max() + 1)
     if a_range.size == 0 or b_range.size == 0:
         raise SeatingError("seating: the femur's lowest region is larger than the insert footprint")
-    lift, per = _lift_map((gi, gj, hf), support, ins, a_range, b_range, h, split)
+    lift = _lift_map((gi, gj, hf), support, ins, a_range, b_range, h, split)
     if np.isnan(lift).all():
         raise SeatingError("seating: no translation rests the femur on both compartments of the insert")
     best = np.nanmin(lift)
