@@ -140,11 +140,11 @@ class _System:
             t_ie + float(self.restraint.ie_torque_Nmm(math.degrees(q[2]))),
         )
 
-    def contact(self, t, q, theta, purpose="rhs"):
+    def contact(self, t, q, theta):
         key = (t, *q)
         if key == self._cache_key:
             return self._cache_loads
-        loads = self.counter.loads(relative_pose(q, theta), purpose)
+        loads = self.counter.loads(relative_pose(q, theta), "rhs")
         self._cache_key, self._cache_loads = key, loads
         return loads
 
@@ -181,10 +181,10 @@ class _System:
             J[5:, 5 + j] = (self.accel(t, q, uj, fl, L0) - a0) / hu
         return J
 
-    def static_residual(self, t, q, purpose="equilibrium"):
+    def static_residual(self, t, q):
         """Generalized force (5,) at rest (u = 0, qdd = 0), scaled to N."""
         fl = self.flexion(t)
-        loads = self.counter.loads(relative_pose(q, fl[0]), purpose)
+        loads = self.counter.loads(relative_pose(q, fl[0]), "equilibrium")
         f = equations.forcing(q, np.zeros(5), fl, loads, self.applied(t, q), self.params)
         return f / _RESIDUAL_SCALE
 
