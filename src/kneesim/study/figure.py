@@ -46,15 +46,17 @@ def plot_figure1(
     gs = fig.add_gridspec(rows, 3)
     names = list(POSE_NAMES) + list(LOAD_NAMES)
     units = list(POSE_UNITS) + list(LOAD_UNITS)
+    percent = {label: _percent(res, period_s) for label, res in results.items()}
+    x_max = 100 * max(1, round((results[next(iter(results))].time_s[-1]) / period_s))
     for k, (name, unit) in enumerate(zip(names, units)):
         ax = fig.add_subplot(gs[k // 3, k % 3])
         for i, (label, res) in enumerate(results.items()):
             data = res.pose[:, k] if k < 6 else res.loads[:, k - 6]
-            ax.plot(_percent(res, period_s), data, label=label, **_STYLE.get(i, {}))
+            ax.plot(percent[label], data, label=label, **_STYLE.get(i, {}))
         ax.set_title(_LONG[name], fontsize=10)
         ax.set_ylabel(_UNIT_LABEL[unit])
         ax.set_xlabel("gait cycle (%)")
-        ax.set_xlim(0, 100 * max(1, round((results[next(iter(results))].time_s[-1]) / period_s)))
+        ax.set_xlim(0, x_max)
         ax.grid(alpha=0.3)
         if k == 0:
             ax.legend(fontsize=9)
