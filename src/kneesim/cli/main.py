@@ -12,7 +12,7 @@ import sys
 
 from kneesim import __version__
 
-# (module, required) - sub-command modules are imported lazily so one broken import names itself.
+# Sub-command modules, imported when the parser is built.
 SUBCOMMANDS = ("loads", "simulate", "build_surrogate", "reproduce")
 
 
