@@ -157,11 +157,14 @@ def test_regenerating_gives_the_committed_equations():
     for _ in range(5):
         mp, q, u, flex, loads, applied = _random_case(rng)
         p = mp.vector()
-        np.testing.assert_allclose(ns["mass_matrix"](q, flex[0], p), eom.mass_matrix(q, flex[0], p), rtol=1e-12)
-        np.testing.assert_allclose(
-            ns["forcing"](q, u, *flex, loads, applied, p), eom.forcing(q, u, *flex, loads, applied, p),
-            rtol=1e-10, atol=1e-9,
-        )
+        q, u, loads, applied, p = (np.asarray(v, dtype=float) for v in (q, u, loads, applied, p))
+        m_new, m_old, f_new, f_old = np.empty((5, 5)), np.empty((5, 5)), np.empty(5), np.empty(5)
+        ns["mass_matrix_into"](q, flex[0], p, m_new)
+        eom.mass_matrix_into(q, flex[0], p, m_old)
+        ns["forcing_into"](q, u, *flex, loads, applied, p, f_new)
+        eom.forcing_into(q, u, *flex, loads, applied, p, f_old)
+        np.testing.assert_allclose(m_new, m_old, rtol=1e-12)
+        np.testing.assert_allclose(f_new, f_old, rtol=1e-10, atol=1e-9)
 
 
 def test_relative_pose_is_tibia_inverse_times_femur():

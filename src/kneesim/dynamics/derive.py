@@ -2,10 +2,9 @@
 
 Run ``python -m kneesim.dynamics.derive`` to regenerate ``kneesim/dynamics/generated/eom.py``
 (committed, so that importing kneesim never needs sympy and the expressions can be reviewed).
-Each expression set is written twice from the same common-subexpression elimination: as
-functions returning lists (``mass_matrix``, ``forcing``: Python callers) and as functions filling
-a preallocated array (``mass_matrix_into``, ``forcing_into``: compiled unchanged by numba in
-``kneesim.dynamics.compiled``);
+Each expression set is written once, as a function filling a preallocated array
+(``mass_matrix_into``, ``forcing_into``), which Python callers (``kneesim.dynamics.equations``)
+run as it is and ``kneesim.dynamics.compiled`` compiles unchanged with numba;
 ``tests/test_dynamics.py`` checks that regenerating gives the same expressions.
 
 Model (docs/dynamics.md): ground frame N (x anterior, y superior, z lateral).
@@ -105,36 +104,23 @@ def derive() -> dict:
     }
 
 
-def _unpack(names, seq: str) -> str:
-    return f"    {', '.join(str(n) for n in names)}, = {seq}\n"
-
-
 def _index(names, seq: str) -> str:
     """One indexed read per name: works on arrays inside numba (no tuple unpacking of arrays)."""
     return "".join(f"    {n} = {seq}[{i}]\n" for i, n in enumerate(names))
 
 
-def _body(exprs, out_shape: tuple[int, ...], into: bool = False) -> str:
-    """Python source computing ``exprs`` (flat list) with common subexpressions shared; returned
-    as (nested) lists, or with ``into`` written into the preallocated array ``out``."""
+def _body(exprs, out_shape: tuple[int, ...]) -> str:
+    """Python source computing ``exprs`` (flat list) with common subexpressions shared, written
+    into the preallocated array ``out`` of ``out_shape``."""
     repl, reduced = sm.cse(exprs, symbols=sm.numbered_symbols("x"), optimizations="basic")
     printer = PythonCodePrinter({"fully_qualified_modules": False})
     lines = [f"    {sym} = {printer.doprint(ex)}\n" for sym, ex in repl]
     vals = [printer.doprint(ex) for ex in reduced]
-    if into:
-        if len(out_shape) == 2:
-            idx = [f"{i}, {j}" for i in range(out_shape[0]) for j in range(out_shape[1])]
-        else:
-            idx = [str(i) for i in range(out_shape[0])]
-        lines += [f"    out[{k}] = {v}\n" for k, v in zip(idx, vals)]
-    elif len(out_shape) == 2:
-        rows = [
-            "[" + ", ".join(vals[i * out_shape[1]:(i + 1) * out_shape[1]]) + "]"
-            for i in range(out_shape[0])
-        ]
-        lines.append("    return [\n" + "".join(f"        {r},\n" for r in rows) + "    ]\n")
+    if len(out_shape) == 2:
+        idx = [f"{i}, {j}" for i in range(out_shape[0]) for j in range(out_shape[1])]
     else:
-        lines.append("    return [" + ", ".join(vals) + "]\n")
+        idx = [str(i) for i in range(out_shape[0])]
+    lines += [f"    out[{k}] = {v}\n" for k, v in zip(idx, vals)]
     return "".join(lines)
 
 
@@ -150,38 +136,24 @@ def generate_source() -> str:
         "from math import cos, sin\n\n"
         f"PARAM_NAMES = {PARAM_NAMES!r}\n\n\n"
     )
-    mass = (
-        "def mass_matrix(q, th, p):\n"
-        '    """M (5x5 nested list, t and t*mm^2) at coordinates q and flexion th (rad)."""\n'
-        + _unpack(d["q"], "q") + "    del q_a, q_m, q_s\n" + _unpack(d["params"], "p")
-        + _body(list(M), (5, 5))
-    )
-    forcing = (
-        "\n\ndef forcing(q, u, th, thd, thdd, loads, applied, p):\n"
-        '    """f (5 list, N and N*mm): generalized active minus velocity-dependent inertia forces.\n\n'
-        "    loads: [Fx, Fy, Fz N, Tx, Ty, Tz N*mm] insert on femur (insert frame, about its origin);\n"
-        "    applied: [f_ax N (compressive > 0), f_ap N (+x on tibia), t_ie N*mm (+y on tibia)].\n"
-        '    """\n'
-        + _unpack(d["q"], "q") + _unpack(d["u"], "u") + _unpack(d["loads"], "loads")
-        + _unpack(d["applied"], "applied") + _unpack(d["params"], "p")
-        + _body(list(f), (5,))
-    )
     mass_into = (
-        "\n\ndef mass_matrix_into(q, th, p, out):\n"
-        '    """mass_matrix() written into the (5, 5) float array ``out``; q, p: float arrays.\n\n'
-        "    Array-only (indexed reads and writes), so numba compiles it unchanged\n"
-        '    (kneesim.dynamics.compiled)."""\n'
-        + _index(d["q"], "q") + _index(d["params"], "p") + _body(list(M), (5, 5), into=True)
+        "def mass_matrix_into(q, th, p, out):\n"
+        '    """M (t, t*mm, t*mm^2) at coordinates q and flexion th (rad), written into the (5, 5)\n'
+        "    float array ``out``; q, p: float arrays. Array-only (indexed reads and writes), so\n"
+        '    numba compiles it unchanged (kneesim.dynamics.compiled)."""\n'
+        + _index(d["q"], "q") + _index(d["params"], "p") + _body(list(M), (5, 5))
     )
     forcing_into = (
         "\n\ndef forcing_into(q, u, th, thd, thdd, loads, applied, p, out):\n"
-        '    """forcing() written into the (5,) float array ``out``; all inputs float arrays\n'
-        '    (applied: [f_ax, f_ap, t_ie]). Array-only, numba-compilable."""\n'
+        '    """f (N and N*mm): generalized active minus velocity-dependent inertia forces, written\n'
+        '    into the (5,) float array ``out``. loads: [Fx, Fy, Fz N, Tx, Ty, Tz N*mm] insert on femur\n'
+        '    (insert frame, about its origin); applied: [f_ax N (compressive > 0), f_ap N (+x on\n'
+        '    tibia), t_ie N*mm (+y on tibia)]. All inputs float arrays; array-only, numba-compilable."""\n'
         + _index(d["q"], "q") + _index(d["u"], "u") + _index(d["loads"], "loads")
         + _index(d["applied"], "applied") + _index(d["params"], "p")
-        + _body(list(f), (5,), into=True)
+        + _body(list(f), (5,))
     )
-    return head + mass + forcing + mass_into + forcing_into
+    return head + mass_into + forcing_into
 
 
 def main() -> None:

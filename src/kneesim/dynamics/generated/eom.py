@@ -9,89 +9,10 @@ from math import cos, sin
 PARAM_NAMES = ('mt', 'rtx', 'rty', 'rtz', 'Itx', 'Ity', 'Itz', 'mf', 'rfx', 'rfy', 'rfz', 'Ifx', 'Ify', 'Ifz', 'g', 'c_a', 'c_m', 'c_psi', 'c_s', 'c_phi')
 
 
-def mass_matrix(q, th, p):
-    """M (5x5 nested list, t and t*mm^2) at coordinates q and flexion th (rad)."""
-    q_a, q_m, q_psi, q_s, q_phi, = q
-    del q_a, q_m, q_s
-    mt, rtx, rty, rtz, Itx, Ity, Itz, mf, rfx, rfy, rfz, Ifx, Ify, Ifz, g, c_a, c_m, c_psi, c_s, c_phi, = p
-    x0 = sin(q_psi)
-    x1 = cos(q_psi)
-    x2 = -mt*(rtx*x0 - rtz*x1)
-    x3 = -mt*(rtx*x1 + rtz*x0)
-    x4 = sin(q_phi)
-    x5 = sin(th)
-    x6 = cos(th)
-    x7 = -mf*(rfx*x4*x5 + rfy*x4*x6 + rfz*cos(q_phi))
-    x8 = rfx**2
-    x9 = rfy**2
-    x10 = 2*th
-    x11 = cos(x10)
-    return [
-        [mt, 0, x2, 0, 0],
-        [0, mt, x3, 0, 0],
-        [x2, x3, Ity + mt*(rtx**2 + rtz**2), 0, 0],
-        [0, 0, 0, mf, x7],
-        [0, 0, 0, x7, Ifx*x6**2 + Ify*x5**2 + (1/2)*mf*(2*rfx*rfy*sin(x10) + 2*rfz**2 - x11*x8 + x11*x9 + x8 + x9)],
-    ]
-
-
-def forcing(q, u, th, thd, thdd, loads, applied, p):
-    """f (5 list, N and N*mm): generalized active minus velocity-dependent inertia forces.
-
-    loads: [Fx, Fy, Fz N, Tx, Ty, Tz N*mm] insert on femur (insert frame, about its origin);
-    applied: [f_ax N (compressive > 0), f_ap N (+x on tibia), t_ie N*mm (+y on tibia)].
-    """
-    q_a, q_m, q_psi, q_s, q_phi, = q
-    u_a, u_m, u_psi, u_s, u_phi, = u
-    Fx, Fy, Fz, Tx, Ty, Tz, = loads
-    f_ax, f_ap, t_ie, = applied
-    mt, rtx, rty, rtz, Itx, Ity, Itz, mf, rfx, rfy, rfz, Ifx, Ify, Ifz, g, c_a, c_m, c_psi, c_s, c_phi, = p
-    x0 = cos(q_psi)
-    x1 = sin(q_psi)
-    x2 = u_psi**2
-    x3 = Fz*x0
-    x4 = g*mf
-    x5 = sin(th)
-    x6 = cos(q_phi)
-    x7 = mf*x6
-    x8 = x5*x7
-    x9 = rfy*thdd
-    x10 = u_phi**2
-    x11 = sin(q_phi)
-    x12 = mf*rfz
-    x13 = cos(th)
-    x14 = x13*x7
-    x15 = rfx*thdd
-    x16 = thd**2
-    x17 = rfx*x16
-    x18 = rfy*x16
-    x19 = thd*u_phi
-    x20 = 2*mf*x11*x19
-    x21 = (1/2)*x10
-    x22 = rfx*x21
-    x23 = x22*x8
-    x24 = rfy*x21
-    x25 = x14*x24
-    x26 = 2*th
-    x27 = cos(x26)
-    x28 = sin(x26)
-    x29 = x12*x13
-    x30 = x19*x28
-    x31 = x12*x5
-    x32 = q_phi + th
-    x33 = (1/2)*x4
-    x34 = rfx*x33
-    x35 = rfy*x33
-    x36 = q_phi - th
-    x37 = mf*x30
-    return [-Fx*x0 - Fz*x1 - c_a*u_a + f_ap + mt*rtx*x0*x2 + mt*rtz*x1*x2, Fx*x1 - c_m*u_m - mt*rtx*x1*x2 + mt*rtz*x0*x2 - x3, -Ty - c_psi*u_psi + t_ie, Fy - c_s*u_s - f_ax + rfx*x13*x20 - rfy*x20*x5 - x10*x11*x12 - x14*x15 + x14*x18 + x14*x22*x28 + x17*x8 - x23*x27 + x23 + x24*x28*x8 + x25*x27 + x25 - x4 + x8*x9, Fx*q_s*x1 - Fy*q_m + Ifx*x30 - Ify*x30 + Tx*x0 + Tz*x1 - c_phi*u_phi - 2*mf*rfx*rfy*x19*x27 - q_s*x3 - rfx**2*x37 + rfy**2*x37 + rfz*x4*x6 + x15*x29 - x17*x31 - x18*x29 - x31*x9 - x34*cos(x32) + x34*cos(x36) + x35*sin(x32) + x35*sin(x36)]
-
-
 def mass_matrix_into(q, th, p, out):
-    """mass_matrix() written into the (5, 5) float array ``out``; q, p: float arrays.
-
-    Array-only (indexed reads and writes), so numba compiles it unchanged
-    (kneesim.dynamics.compiled)."""
+    """M (t, t*mm, t*mm^2) at coordinates q and flexion th (rad), written into the (5, 5)
+    float array ``out``; q, p: float arrays. Array-only (indexed reads and writes), so
+    numba compiles it unchanged (kneesim.dynamics.compiled)."""
     q_a = q[0]
     q_m = q[1]
     q_psi = q[2]
@@ -157,8 +78,10 @@ def mass_matrix_into(q, th, p, out):
 
 
 def forcing_into(q, u, th, thd, thdd, loads, applied, p, out):
-    """forcing() written into the (5,) float array ``out``; all inputs float arrays
-    (applied: [f_ax, f_ap, t_ie]). Array-only, numba-compilable."""
+    """f (N and N*mm): generalized active minus velocity-dependent inertia forces, written
+    into the (5,) float array ``out``. loads: [Fx, Fy, Fz N, Tx, Ty, Tz N*mm] insert on femur
+    (insert frame, about its origin); applied: [f_ax N (compressive > 0), f_ap N (+x on
+    tibia), t_ie N*mm (+y on tibia)]. All inputs float arrays; array-only, numba-compilable."""
     q_a = q[0]
     q_m = q[1]
     q_psi = q[2]
