@@ -52,11 +52,53 @@ def test_interpolates_training_data(correlation):
 def test_reproduces_cubic_polynomial(correlation):
     x = sample(40, 1)
     y = random_cubic(x, 7)
-    model = Kriging(trend=3, correlation=correlation, n_starts=1).fit(x, y)
+    model = Kriging(trend=3, correlation=correlation, n_starts=1, extrapolation="kriging").fit(x, y)
     x_new = sample(25, 2, LOWER - 0.5, UPPER + 0.5)  # also slightly outside the box
     y_new = random_cubic(x_new, 7)
     np.testing.assert_allclose(model.predict(x_new), y_new, rtol=0, atol=1e-7 * np.ptp(y_new))
     assert np.max(np.abs(model.loo_residuals())) < 1e-7 * np.ptp(y)
+
+
+@pytest.mark.parametrize("correlation", CORRELATIONS)
+def test_linear_extrapolation_continues_from_the_box_face(correlation):
+    x = sample(40, 1)
+    y = random_cubic(x, 7)
+    linear = Kriging(trend=3, correlation=correlation, n_starts=1).fit(x, y)
+    raw = Kriging(trend=3, correlation=correlation, n_starts=1, extrapolation="kriging").fit(x, y)
+    inside = sample(20, 3, linear.lower_, linear.upper_)
+    assert np.array_equal(linear.predict(inside), raw.predict(inside))
+    # along each input, past the upper and the lower face: value continuous at the face,
+    # slope there = the cubic's derivative, then straight (equal increments)
+    base = 0.5 * (linear.lower_ + linear.upper_)
+    for j in range(3):
+        for face, sign in ((linear.upper_[j], 1.0), (linear.lower_[j], -1.0)):
+            width = linear.upper_[j] - linear.lower_[j]
+            pts = np.tile(base, (4, 1))
+            pts[:, j] = face + sign * width * np.array([0.0, 0.1, 0.2, 0.3])
+            v = linear.predict(pts)
+            exact = random_cubic(pts, 7)
+            span = np.ptp(y)
+            assert abs(v[0] - exact[0]) < 1e-7 * span
+            steps = np.diff(v)
+            np.testing.assert_allclose(steps, steps[0], rtol=1e-9, atol=1e-9 * span)
+            h = 1e-6 * width
+            probe = np.array([pts[0], pts[0]])
+            probe[1, j] -= sign * h
+            slope = sign * (random_cubic(probe, 7)[0] - random_cubic(probe, 7)[1]) / h
+            np.testing.assert_allclose(steps[0] / (sign * 0.1 * width), slope, rtol=1e-3, atol=1e-6 * span / width)
+            # the raw predictor follows the cubic trend out there instead
+            np.testing.assert_allclose(raw.predict(pts), exact, rtol=0, atol=1e-6 * span)
+    # a corner: both excesses add their slopes
+    corner = linear.upper_ + 0.1 * (linear.upper_ - linear.lower_)
+    c0 = linear.upper_.copy()
+    parts = [linear.predict(c0[None])[0]]
+    for j in range(3):
+        p = c0.copy()
+        p[j] = corner[j]
+        parts.append(linear.predict(p[None])[0] - parts[0])
+    np.testing.assert_allclose(linear.predict(corner[None])[0], sum(parts), rtol=1e-12, atol=1e-9 * np.ptp(y))
+    with pytest.raises(ValueError, match="extrapolation must be one of"):
+        Kriging(extrapolation="cubic")
 
 
 @pytest.mark.parametrize("correlation", CORRELATIONS)
@@ -161,9 +203,11 @@ def test_compiled_predictor_equals_predict():
     stacked = np.array([stack.predict_one(p) for p in x_new])
     for i, model in enumerate(models):
         ref = model.predict(x_new)
-        np.testing.assert_allclose(stacked[:, i], ref, rtol=1e-11, atol=1e-12 * np.abs(ref).max())
-        np.testing.assert_allclose([model.predict_one(p) for p in x_new], ref, rtol=1e-11,
-                                   atol=1e-12 * np.abs(ref).max())
+        # some queries are outside the box: the linear continuation's one-sided slope turns
+        # ~1e-15 rounding differences between the two predictors into ~1e-11
+        np.testing.assert_allclose(stacked[:, i], ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
+        np.testing.assert_allclose([model.predict_one(p) for p in x_new], ref, rtol=1e-10,
+                                   atol=1e-10 * np.abs(ref).max())
 
 
 @pytest.mark.parametrize("correlation", CORRELATIONS)

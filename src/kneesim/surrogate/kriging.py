@@ -64,6 +64,11 @@ __all__ = [
 ]
 
 CORRELATIONS = ("gaussian", "exponential", "matern52")
+EXTRAPOLATIONS = ("linear", "kriging")
+# Linear extrapolation: the slope at the box face is the one-sided difference over this step
+# inward (unit-box units, i.e. 1e-3 of the input's range): small against every fitted length
+# scale (theta >= 1e-2), large against rounding (the predictor is accurate to ~1e-12 relative).
+_EXTRAPOLATION_STEP = 1e-3
 _CODE = {"gaussian": 0, "exponential": 1, "matern52": 2}
 _SQRT5 = math.sqrt(5.0)
 _FORMAT = "kneesim.kriging"
@@ -247,6 +252,11 @@ class Kriging:
     bounds : optional (lower (d,), upper (d,)) input box in input units; default: the training
         data's min/max per column.
     maxiter : L-BFGS-B iteration limit per start.
+    extrapolation : "linear" (default) or "kriging": what ``predict`` gives outside the input
+        box. "linear": the value at the nearest box point plus the one-sided slope there (the
+        Kriging predictor continued linearly from the box face, see ``_EXTRAPOLATION_STEP``);
+        "kriging": the raw predictor, which outside the data reverts to the polynomial trend
+        (a cubic trend then grows cubically). Inside the box both are identical.
     blas_threads : BLAS threads while fitting (default 1; None leaves the library default).
         On the 2-core machine here, multi-threaded OpenBLAS made 600x600 Cholesky/QR 4-20x
         slower than one thread (65 ms vs 2.9 ms), and parallel static analyses want the cores.
@@ -267,6 +277,7 @@ class Kriging:
         theta=None,
         bounds=None,
         maxiter: int = 100,
+        extrapolation: str = "linear",
         blas_threads: int | None = 1,
     ):
         if trend not in (0, 1, 2, 3):
@@ -288,7 +299,10 @@ class Kriging:
         self.theta_bounds = (lo, hi)
         self.theta = None if theta is None else np.asarray(theta, dtype=np.float64)
         self.bounds = bounds
+        if extrapolation not in EXTRAPOLATIONS:
+            raise ValueError(f"Kriging: extrapolation must be one of {EXTRAPOLATIONS}, got {extrapolation!r}")
         self.maxiter = int(maxiter)
+        self.extrapolation = extrapolation
         self.blas_threads = blas_threads
         self._stack = None
 
@@ -415,20 +429,37 @@ class Kriging:
             raise ValueError("Kriging: the model is not fitted; call fit(X, y) first")
 
     def predict(self, X) -> np.ndarray:
-        """Predictions (m,) in output units at X (m, d) in input units (numpy, chunked)."""
+        """Predictions (m,) in output units at X (m, d) in input units (numpy, chunked).
+        Outside the input box: see ``extrapolation``."""
         self._require_fitted()
         X = _check_matrix("X", X, 2)
         d = self.lower_.shape[0]
         if X.shape[1] != d:
             raise ValueError(f"Kriging: X must have {d} columns, got {X.shape[1]}")
+        u = self._scaled(X)
+        if self.extrapolation == "kriging":
+            return self._predict_unit(u)
+        c = np.clip(u, 0.0, 1.0)
+        out = self._predict_unit(c)
+        excess = u - c  # signed distance past the face, per input (0 inside)
+        rows, cols = np.nonzero(excess)
+        if rows.size:
+            inward = c[rows].copy()
+            inward[np.arange(rows.size), cols] -= np.sign(excess[rows, cols]) * _EXTRAPOLATION_STEP
+            slope = (out[rows] - self._predict_unit(inward)) / _EXTRAPOLATION_STEP
+            np.add.at(out, rows, slope * np.abs(excess[rows, cols]))
+        return out
+
+    def _predict_unit(self, u: np.ndarray) -> np.ndarray:
+        """The Kriging predictor (m,) at points u (m, d) in the unit box coordinates."""
         u_train = self._scaled(self.X_)
         code = _CODE[self.correlation]
-        out = np.empty(X.shape[0])
+        out = np.empty(u.shape[0])
         chunk = max(1, 2_000_000 // max(1, u_train.shape[0]))
-        for start in range(0, X.shape[0], chunk):
-            u = self._scaled(X[start : start + chunk])
-            r = _correlation(code, u, u_train, self.theta_)
-            out[start : start + chunk] = _trend_matrix(2.0 * u - 1.0, self.exponents_) @ self.beta_ + r @ self.alpha_
+        for start in range(0, u.shape[0], chunk):
+            uc = u[start : start + chunk]
+            r = _correlation(code, uc, u_train, self.theta_)
+            out[start : start + chunk] = _trend_matrix(2.0 * uc - 1.0, self.exponents_) @ self.beta_ + r @ self.alpha_
         return out
 
     def predict_one(self, x) -> float:
@@ -476,6 +507,7 @@ class Kriging:
             "nugget_used": float(self.nugget_used_),
             "theta_bounds": list(self.theta_bounds),
             "maxiter": self.maxiter,
+            "extrapolation": self.extrapolation,
             "neg_log_likelihood": float(self.neg_log_likelihood_),
             "sigma2": float(self.sigma2_),
             "theta": self.theta_.copy(),
@@ -508,6 +540,8 @@ class Kriging:
             n_starts=int(data.get("n_starts", 4)), seed=int(data.get("seed", 0)),
             nugget=float(data["nugget"]), theta_bounds=tuple(data.get("theta_bounds", (1e-2, 1e1))),
             maxiter=int(data.get("maxiter", 100)),
+            # files written before linear extrapolation existed keep the predictor they had
+            extrapolation=str(data.get("extrapolation", "kriging")),
         )
         X = np.asarray(data["X"], dtype=np.float64)
         n, d = X.shape if X.ndim == 2 else (None, None)
@@ -621,7 +655,8 @@ def fast_expneg(arg, out):
 
 # One model packed in one float64 record (everything as floats, so that a whole surrogate
 # fits in one flat array that a compiled ODE right-hand side can take as a raw pointer):
-#   [0] correlation code  [1] d  [2] n  [3] p (trend terms)  [4] record length  [5..7] 0
+#   [0] correlation code  [1] d  [2] n  [3] p (trend terms)  [4] record length
+#   [5] extrapolation (1: linear, 0: raw Kriging predictor)  [6..7] 0
 #   then, from _REC_HEADER: lower (d), inv_range (d), w (d), beta (p), parent (p), var (p),
 #   ut (d, n) row-major, alpha (n).
 # w and ut carry the length scales and the correlation's constant: ut[j, i] = w_j u_ij with
@@ -662,13 +697,14 @@ def pack_kriging(model: "Kriging") -> np.ndarray:
     parent, var = _trend_recursion(model.exponents_)
     body = [model.lower_, 1.0 / (model.upper_ - model.lower_), w, model.beta_, parent, var, ut.ravel(), model.alpha_]
     length = _REC_HEADER + sum(b.size for b in body)
-    header = np.array([code, d, n, p, length, 0, 0, 0], dtype=np.float64)
+    linear = 1.0 if model.extrapolation == "linear" else 0.0
+    header = np.array([code, d, n, p, length, linear, 0, 0], dtype=np.float64)
     return np.concatenate([header] + [np.asarray(b, dtype=np.float64).ravel() for b in body])
 
 
 def record_scratch_size(record: np.ndarray) -> int:
-    """Floats of scratch that :func:`predict_record` needs for ``record``: n + p + d."""
-    return int(record[2] + record[3] + record[1])
+    """Floats of scratch that :func:`predict_record` needs for ``record``: n + p + 3 d."""
+    return int(record[2] + record[3] + 3 * record[1])
 
 
 @njit(cache=True, fastmath=_FASTMATH)
@@ -699,8 +735,44 @@ def _argument6(code, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i):
 def predict_record(x, rec, scratch):
     """Prediction (output units) of one packed model (``pack_kriging``) at x (d,) in input units.
 
-    rec: the model's record (a slice of a larger array is fine); scratch: >= n + p + d float64,
-    overwritten. Allocates nothing, so it can run inside a numba cfunc on raw-pointer arrays.
+    rec: the model's record (a slice of a larger array is fine); scratch: >=
+    ``record_scratch_size(rec)`` float64, overwritten. Allocates nothing, so it can run inside a
+    numba cfunc on raw-pointer arrays. Outside the input box a record with linear extrapolation
+    (``rec[5]``) is continued linearly from the nearest box point, as ``Kriging.predict``: one
+    extra evaluation per input past the box."""
+    d = int(rec[1])
+    n = int(rec[2])
+    p = int(rec[3])
+    o = _REC_HEADER
+    lower, inv_range = rec[o : o + d], rec[o + d : o + 2 * d]
+    u = scratch[n + p + d : n + p + 2 * d]
+    outside = False
+    for j in range(d):
+        u[j] = (x[j] - lower[j]) * inv_range[j]
+        outside = outside or not (0.0 <= u[j] <= 1.0)
+    if not outside or rec[5] == 0.0:
+        return _predict_scaled(u, rec, scratch)
+    v = scratch[n + p + 2 * d : n + p + 3 * d]
+    for j in range(d):
+        v[j] = min(max(u[j], 0.0), 1.0)
+    value = _predict_scaled(v, rec, scratch)
+    at_face = value
+    for j in range(d):
+        excess = u[j] - v[j]
+        if excess != 0.0:
+            step = _EXTRAPOLATION_STEP if excess > 0.0 else -_EXTRAPOLATION_STEP
+            v[j] -= step
+            slope = (at_face - _predict_scaled(v, rec, scratch)) / step
+            v[j] += step
+            value += slope * excess
+    return value
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _predict_scaled(u, rec, scratch):
+    """The Kriging predictor of record ``rec`` at u (d,) in unit-box coordinates (u is read,
+    not written; scratch[:n + p + d] is overwritten).
+
     For d = 6 (every kneesim surrogate) one fused pass over the points forms the distance, the
     exp and the weighted sum, with no s array written and re-read (1.02 vs 1.19 us per output,
     6.4 vs 7.5 us per surrogate_loads_packed, n = 622, benchmarks/bench_kriging.py); other d
@@ -713,7 +785,7 @@ def predict_record(x, rec, scratch):
     # Sub-arrays as slices, indexed from 0 by range() counters: with rec[offset + i] numba's
     # negative-index wraparound check stays in the loop and blocks vectorisation (5x slower).
     o = _REC_HEADER
-    lower, inv_range, w = rec[o : o + d], rec[o + d : o + 2 * d], rec[o + 2 * d : o + 3 * d]
+    w = rec[o + 2 * d : o + 3 * d]  # after lower (d), inv_range (d): used by predict_record
     o += 3 * d
     beta, parent, var = rec[o : o + p], rec[o + p : o + 2 * p], rec[o + 2 * p : o + 3 * p]
     o += 3 * p
@@ -723,7 +795,7 @@ def predict_record(x, rec, scratch):
     basis = scratch[n : n + p]
     c = scratch[n + p : n + p + d]  # first the scaled point u, then the centred 2u - 1
     for j in range(d):
-        c[j] = (x[j] - lower[j]) * inv_range[j]
+        c[j] = u[j]
     acc = 0.0
     # One loop per correlation code (the branch outside the loops: LLVM did not unswitch it, and
     # with it inside, nothing vectorised: 5.2 vs 1.2 us per output); within each branch code is
