@@ -79,3 +79,56 @@ def test_changed_settings_rerun_the_stages_that_depend_on_them():
 def test_cli_reports_a_missing_profile_file(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path / "o"), "--profile", str(tmp_path / "nope.csv")]) == 2
     assert "nope.csv" in capsys.readouterr().err
+
+
+class _Unstable:
+    """The closed-form two-sphere contact with a negative AP stiffness: the machine runs away
+    within a few hundredths of a second (a contact model that cannot finish a cycle)."""
+
+    def __init__(self):
+        from kneesim.contact.analytic import TwoSphereFoundation
+
+        self.model = TwoSphereFoundation()
+
+    def loads(self, pose):
+        out = self.model.loads(pose)
+        out[0] += 500.0 * pose[0]  # N per mm of xt, destabilising
+        return out
+
+
+def test_a_simulation_stage_that_stops_early_is_kept_for_the_surrogate_and_refused_for_ef(tmp_path):
+    from kneesim.study.reproduce import _simulation_run_kwargs, _simulation_stage
+
+    run = _simulation_run_kwargs(StudySettings())
+    with pytest.raises(RuntimeError, match="did not finish: simulation diverged"):
+        _simulation_stage("ef", tmp_path / "ef", "k", _Unstable(), run, False, {}, [])
+    result, summary = _simulation_stage("surrogate", tmp_path / "s", "k", _Unstable(), run, False, {}, [],
+                                        must_finish=False)
+    assert result.status == "diverged" and summary["status"] == "diverged"
+    assert 0.0 < result.time_s[-1] < 0.5
+    stage = json.loads((tmp_path / "s" / "stage.json").read_text())
+    assert stage["status"] == "done" and stage["simulation_status"] == "diverged"
+    reused = []
+    again, _ = _simulation_stage("surrogate", tmp_path / "s", "k", _Unstable(), run, False, {}, reused,
+                                 must_finish=False)
+    assert reused == ["s"] and again.time_s[-1] == pytest.approx(result.time_s[-1], rel=1e-9)
+
+
+def test_an_incomplete_surrogate_run_meets_no_seed_figure_and_the_report_says_why(study):
+    from kneesim.study.bounds import check_against_seed
+    from kneesim.study.report import render_markdown
+
+    _, report = study
+    errors = {"rmse": {c: 0.0 for c in COMPARED}, "mae": {c: 0.0 for c in COMPARED}}
+    check = check_against_seed(errors, None, complete=False)
+    assert check["complete"] is False and check["all_met"] is False
+    assert check["speedup"] == {"seed_value": 51.0, "this_run": None, "meets": False}
+    assert not any(row["meets"] for m in ("rmse", "mae") for row in check[m].values())
+    assert check_against_seed(errors, 60.0)["all_met"] is True
+    incomplete = {**report, "speedup": None, "compared_t_span_s": [0.0, 0.42],
+                  "surrogate_simulation": {"status": "diverged", "message": "ran away", "complete": False},
+                  "seed_bounds": check}
+    md = render_markdown(incomplete)
+    assert "did not complete" in md and "t = 0 to 0.42 s" in md and "not measured" in md
+    assert "did not complete" not in render_markdown({**report, "seed_bounds": report["seed_bounds"]["check"]})
+    assert report["surrogate_simulation"]["complete"] is True

@@ -58,7 +58,9 @@ def run(args) -> int:
         raise CliError(str(exc)) from exc
     check = report["seed_bounds"]["check"]
     print(json.dumps({"rmse": report["rmse"], "mae": report["mae"], "cpu_s": report["cpu_s"],
-                      "speedup": round(report["speedup"], 1), "all_seed_bounds_met": check["all_met"]},
+                      "speedup": None if report["speedup"] is None else round(report["speedup"], 1),
+                      "surrogate_simulation": report["surrogate_simulation"],
+                      "all_seed_bounds_met": check["all_met"]},
                      indent=2))
     print(f"report: {Path(args.out) / 'report.md'}  figure: {Path(args.out) / 'figure1.png'}")
     return 0

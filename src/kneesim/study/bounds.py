@@ -26,11 +26,13 @@ def kind_of(column: str) -> str:
     raise ValueError(f"no seed bound for column {column!r}")
 
 
-def check_against_seed(errors: dict, speedup: float) -> dict:
+def check_against_seed(errors: dict, speedup: float | None, complete: bool = True) -> dict:
     """Per seed figure: the study's bound, this run's worst value, and whether it meets it.
 
     ``errors``: ``{"rmse": {col: v}, "mae": {col: v}}`` from :func:`kneesim.study.compare.compare`.
-    The prescribed flexion ``zr`` is included (its error should be ~0).
+    The prescribed flexion ``zr`` is included (its error should be ~0). ``complete``: whether the
+    surrogate simulation covered the whole run; if not, ``speedup`` is None (not measured) and
+    nothing is met (``out["complete"]`` says so), whatever the errors over the part it covered.
     """
     out: dict = {}
     for metric in ("rmse", "mae"):
@@ -48,12 +50,17 @@ def check_against_seed(errors: dict, speedup: float) -> dict:
             }
             for k, bound in SEED_BOUNDS[metric].items()
         }
+    if not complete:
+        for metric in ("rmse", "mae"):
+            for row in out[metric].values():
+                row["meets"] = False
     out["speedup"] = {
         "seed_value": SEED_BOUNDS["speedup"],
-        "this_run": float(speedup),
-        "meets": bool(speedup > SEED_BOUNDS["speedup"]),
+        "this_run": None if speedup is None else float(speedup),
+        "meets": speedup is not None and bool(speedup > SEED_BOUNDS["speedup"]),
     }
-    out["all_met"] = all(
+    out["complete"] = bool(complete)
+    out["all_met"] = complete and all(
         v["meets"] for m in ("rmse", "mae") for v in out[m].values()
     ) and out["speedup"]["meets"]
     return out

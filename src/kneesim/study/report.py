@@ -22,6 +22,20 @@ def _fmt(v: float) -> str:
     return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
 
 
+def _speedup_text(speedup) -> str:
+    return "not measured (surrogate run incomplete)" if speedup is None else f"{speedup:.1f}x"
+
+
+def _incomplete_note(report: dict) -> list[str]:
+    """A warning paragraph when the surrogate simulation stopped before the end of the run."""
+    sim = report.get("surrogate_simulation") or {}
+    if sim.get("complete", True):
+        return []
+    t0, t1 = report.get("compared_t_span_s", ["?", "?"])
+    return [f"**The surrogate simulation did not complete** ({sim.get('status')}: {sim.get('message')}). "
+            f"The errors below cover t = {t0:g} to {t1:g} s only; no figure counts as met.", ""]
+
+
 def render_markdown(report: dict) -> str:
     """The report as Markdown: errors, CPU time and sampling, each beside the study's value."""
     seed = report["seed_bounds"]
@@ -30,6 +44,7 @@ def render_markdown(report: dict) -> str:
         "Surrogate dynamic simulation compared with the EF dynamic simulation on the same time "
         "grid. MAE is the maximum absolute error over the cycle, as in the study.",
         "",
+        *_incomplete_note(report),
         "## Errors per degree of freedom",
         "",
         "| quantity | RMSE | max abs error |",
@@ -48,7 +63,7 @@ def render_markdown(report: dict) -> str:
     cpu = report["cpu_s"]
     lines += [
         f"| speed-up EF / surrogate simulation | {SEED_BOUNDS['speedup']:g}x (17 min vs 20 s) | "
-        f"{report['speedup']:.1f}x | {'yes' if seed['speedup']['meets'] else 'NO'} |",
+        f"{_speedup_text(report.get('speedup'))} | {'yes' if seed['speedup']['meets'] else 'NO'} |",
         "",
         "## CPU time (s)",
         "",

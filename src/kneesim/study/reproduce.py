@@ -83,11 +83,14 @@ def _mark_done(stage_dir: Path, key: str, extra: dict) -> None:
 
 
 def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, run: dict,
-                      progress: bool, extra_summary: dict, reused: list):
+                      progress: bool, extra_summary: dict, reused: list, must_finish: bool = True):
     """Run one simulation stage (``run``: :func:`_simulation_run_kwargs`) into ``stage_dir`` - or
     reuse its finished run - and return (SimulationResult, summary dict). Surrogate query counts
     (from the compiled right-hand side) go into the summary (the simulator warns about out-of-box
-    queries once, at its end)."""
+    queries once, at its end). A run that stops early (diverged, solver failure) raises if
+    ``must_finish`` (the EF baseline: without it there is no study); otherwise its outputs up to
+    the stop are kept, the stage counts as done (the run is deterministic) and the caller reports
+    the stop."""
     from kneesim.dynamics.output import read_trajectory_csv, write_simulation_outputs
     from kneesim.dynamics.simulate import simulate
 
@@ -102,9 +105,11 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, run:
               "surrogate_queries": result.settings.get("surrogate_queries")}
     stage_dir.mkdir(parents=True, exist_ok=True)
     write_simulation_outputs(result, stage_dir, extra_summary={**extra_summary, **counts})
-    if result.status != "ok":
+    if result.status != "ok" and must_finish:
         raise RuntimeError(f"simulation in {stage_dir} did not finish: {result.message}")
-    _mark_done(stage_dir, key, {"cpu_s": result.cpu_s})
+    if result.status != "ok":
+        _log(f"{label} stopped early: {result.message}", progress)
+    _mark_done(stage_dir, key, {"cpu_s": result.cpu_s, "simulation_status": result.status})
     return result, json.loads(summ.read_text())
 
 
@@ -184,19 +189,25 @@ def reproduce(
     sur_result, sur_summary = _simulation_stage(
         "stage 3/4 surrogate simulation", out_dir / "surrogate_simulation",
         settings.stage_key("surrogate_simulation"), surrogate, run, progress,
-        {**summary_extra, "contact_model": "surrogate"}, reused)
+        {**summary_extra, "contact_model": "surrogate"}, reused, must_finish=False)
+    complete = sur_result.status == "ok"
 
     # 4. comparison, report, figure
     _log("stage 4/4 comparison, report and figure", progress)
     errors = compare(ef_result, sur_result)
-    _log(f"timing the EF and the surrogate simulation ({TIMING_REPEATS} runs each)", progress)
-    timing = repeated_cpu({"ef_simulation": ef_model, "surrogate_simulation": surrogate}, run)
+    # An incomplete surrogate run is compared over the span it covers; its CPU time is that of
+    # a part of the cycle, so no speed-up is claimed from it.
+    timed = {"ef_simulation": ef_model, **({"surrogate_simulation": surrogate} if complete else {})}
+    _log(f"timing the {' and the '.join(n.replace('_', ' ') for n in timed)} ({TIMING_REPEATS} runs each)",
+         progress)
+    timing = repeated_cpu(timed, run)
     cpu = {
         "ef_simulation": timing["ef_simulation"]["median"],
-        "surrogate_simulation": timing["surrogate_simulation"]["median"],
+        "surrogate_simulation": (timing["surrogate_simulation"]["median"] if complete
+                                 else float(sur_summary["cpu_s"])),
         "surrogate_build": float(build_report.get("build_s", float("nan"))),
     }
-    speedup = cpu["ef_simulation"] / max(cpu["surrogate_simulation"], 1e-12)
+    speedup = cpu["ef_simulation"] / max(cpu["surrogate_simulation"], 1e-12) if complete else None
     period_s = float(run["profile"].period_s)
     peak = int(np.argmax(ef_result.applied[:, 0]))
     state = ef_model.evaluate(ef_result.pose[peak])
@@ -210,6 +221,9 @@ def reproduce(
         "rmse": errors["rmse"],
         "mae": errors["mae"],
         "compared_samples": errors["n_samples"],
+        "compared_t_span_s": errors["t_span_s"],
+        "surrogate_simulation": {"status": sur_result.status, "message": sur_result.message,
+                                 "complete": complete},
         "cpu_s": cpu,
         "speedup": speedup,
         "cpu_timing": {"method": f"median of {TIMING_REPEATS} runs in a row per model, after the stages; "
@@ -222,7 +236,7 @@ def reproduce(
         "sampling": {k: build_report.get(k) for k in
                      ("n_candidates", "n_initial", "n_screened_kept", "n_accepted", "n_failed")},
         "chosen": build_report.get("chosen"),
-        "seed_bounds": {**SEED_BOUNDS, "check": check_against_seed(errors, speedup)},
+        "seed_bounds": {**SEED_BOUNDS, "check": check_against_seed(errors, speedup, complete)},
         "out_of_box_queries": sur_summary.get("out_of_box_queries"),
         "surrogate_queries": sur_summary.get("surrogate_queries"),
         "peak_axial_load": {"time_s": float(ef_result.time_s[peak]),
