@@ -68,6 +68,24 @@ def _fingerprint(out):
     return json.loads((out / STORE_NAME).read_text().splitlines()[0])["fingerprint"]
 
 
+def test_fit_only_settings_reuse_every_static_analysis(built, baseline, tmp_path):
+    import shutil
+
+    out, model, report = built
+    shutil.copy(out / STORE_NAME, tmp_path / STORE_NAME)
+    refit = BuildSettings(**{**SMALL.to_dict(), "trends": [2], "correlations": ["matern52"],
+                             "load_ratio_pad": None})
+    again, rep = build_surrogate(baseline, MODEL, tmp_path, refit, executor=SerialExecutor(), progress=False)
+    assert rep["n_resumed_from_store"] == rep["n_static_analyses"] == report["n_static_analyses"]
+    assert rep["n_accepted"] == report["n_accepted"]
+    assert {c["trend"] for c in rep["chosen"].values()} == {2}
+    assert again.load_ratio_box is None and model.load_ratio_box is not None
+    # a setting that changes the analyses (the screening margin) is refused by the store
+    with pytest.raises(StoreMismatchError):
+        build_surrogate(baseline, MODEL, tmp_path, BuildSettings(**{**SMALL.to_dict(), "margin": 0.3}),
+                        executor=SerialExecutor(), progress=False)
+
+
 def test_held_out_static_analyses_agree_with_surrogate(built):
     out, model, report = built
     rng = np.random.default_rng(1)

@@ -209,3 +209,68 @@ def test_packed_loads_follow_the_reference_load_pose(reference_model):
     assert (packed.query_count, packed.out_of_box_count) == (m.query_count, m.out_of_box_count)
     # the reduced pose really differs from the pose (else this test would not test the reduction)
     assert np.abs(w[:, 1] - poses[:, 1]).max() > 0.1 * (HI[1] - LO[1])
+
+
+@pytest.fixture(scope="module")
+def guarded_model():
+    """The synthetic surrogate with compressive (positive) Fy and a load-ratio box from its
+    training loads (pad 10 %)."""
+    from kneesim.surrogate.model import load_ratio_box
+
+    poses = LO + (HI - LO) * np.random.default_rng(0).random((N, 6))
+    loads = _true_loads(poses)
+    loads[:, 1] *= -1.0
+    z = np.column_stack([loads[:, 1], loads[:, 3], poses[:, [0, 2, 4, 5]]])
+    forward = {"Fy": _fit("Fy", poses, loads[:, 1]), "Tx": _fit("Tx", poses, loads[:, 3])}
+    inverse = {n: _fit(n, z, loads[:, col]) for n, col in (("Fx", 0), ("Fz", 2), ("Ty", 4), ("Tz", 5))}
+    plain = SurrogateContactModel(forward, inverse)
+    guarded = SurrogateContactModel(forward, inverse, load_ratio_box=load_ratio_box(loads, 0.1))
+    return plain, guarded, poses, loads
+
+
+def test_load_ratio_box_bounds_the_loads_per_unit_axial_load(guarded_model):
+    from kneesim.surrogate.model import load_ratio_box
+
+    _, guarded, _, loads = guarded_model
+    lo, hi = guarded.load_ratio_box
+    ratios = loads / loads[:, 1:2]
+    span = ratios.max(axis=0) - ratios.min(axis=0)
+    np.testing.assert_allclose(lo, ratios.min(axis=0) - 0.1 * span)
+    np.testing.assert_allclose(hi, ratios.max(axis=0) + 0.1 * span)
+    assert lo[1] == hi[1] == 1.0
+    with pytest.raises(ValueError, match="Fy > 0"):
+        load_ratio_box(-loads)
+    with pytest.raises(ValueError, match="lower <= upper"):
+        SurrogateContactModel(guarded.forward, guarded.inverse, load_ratio_box=(hi, lo))
+
+
+def test_guarded_loads_are_unchanged_inside_clipped_outside_and_zero_at_lift_off(guarded_model):
+    plain, guarded, poses, _ = guarded_model
+    packed = PackedSurrogate(guarded)
+    # at the training poses every ratio is inside the box: the same bits as without it
+    for q in poses[:20]:
+        assert np.array_equal(guarded.loads(q), plain.loads(q))
+        assert np.array_equal(packed.loads(q), guarded.loads(q))
+    # far outside: loads per unit Fy stay in the box; compiled and Python agree
+    lo, hi = guarded.load_ratio_box
+    far = _queries(300, 4, margin=1.0)
+    got = np.array([guarded.loads(q) for q in far])
+    pk = np.array([packed.loads(q) for q in far])
+    lifted = got[:, 1] <= 0
+    assert np.all(got[lifted] == 0.0) and np.all(pk[lifted] == 0.0)
+    live = ~lifted
+    assert live.sum() > 100
+    r = got[live] / got[live, 1:2]
+    assert np.all(r >= lo - 1e-12) and np.all(r <= hi + 1e-12)
+    raw = np.array([plain.loads(q) for q in far[live]]) / got[live, 1:2]
+    assert np.any((raw < lo - 1e-9) | (raw > hi + 1e-9))  # the guard did act
+    scale = np.abs(got).max(axis=0) + 1e-300
+    for j in range(6):
+        np.testing.assert_allclose(pk[:, j], got[:, j], rtol=1e-9, atol=1e-9 * scale[j])
+    # lift-off: far below the training yt the linear continuation of Fy falls below zero
+    up = 0.5 * (LO + HI)
+    up[1] = LO[1] - 2.5 * (HI[1] - LO[1])
+    assert plain.loads(up)[1] < 0.0
+    assert np.all(guarded.loads(up) == 0.0) and np.all(packed.loads(up) == 0.0)
+    out, inside = packed.evaluate(up)
+    assert not inside

@@ -102,6 +102,16 @@ def test_save_load_round_trip(built, tmp_path):
         assert "train.poses" in npz.files and "Fy.alpha" in npz.files
     save_surrogate(back, tmp_path / "again")  # re-saving gives the same bytes
     assert (tmp_path / "again" / ARRAYS_NPZ).read_bytes() == (out / ARRAYS_NPZ).read_bytes()
+    # the load-ratio box (default build) travels with the file; a version-2 file has none
+    assert model.load_ratio_box is not None
+    for a, b in zip(back.load_ratio_box, model.load_ratio_box):
+        np.testing.assert_array_equal(a, b)
+    old = _copy(out, tmp_path / "v2")
+    doc = json.loads((old / MODEL_JSON).read_text())
+    del doc["load_ratio_box"]
+    doc["format_version"] = 2
+    (old / MODEL_JSON).write_text(json.dumps(doc))
+    assert load_surrogate(old).load_ratio_box is None
 
 
 def _copy(src, dst):

@@ -55,6 +55,9 @@ ALL_CORRELATIONS = ("gaussian", "exponential", "matern52")
 # the reference-load pose it ranks last for all eight outputs (LOO table in docs/surrogate.md)
 # while costing 1/6 of the fitting time. It stays available: BuildSettings(correlations=...).
 SMOOTH_CORRELATIONS = ("gaussian", "matern52")
+# BuildSettings fields that change neither which static analyses run nor their start points.
+_NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
+                       "fit_initial_forward")
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,9 @@ class BuildSettings:
     reference_load: fit the forward Fy, Tx models on the pose measured from the reference-load
     pose (mid-range Fy and Tx of the baseline; see :mod:`kneesim.surrogate.model`) - True by
     default because raw-pose forward models are ~20x less accurate; False: the raw pose.
+    load_ratio_pad: keep the surrogate's loads physical outside its training data (no load at
+    ``Fy <= 0``; loads per unit Fy clipped to the training set's range widened by this fraction
+    of it; :func:`kneesim.surrogate.model.load_ratio_box`); None: no such limits.
     chunk_size: static analyses per executor task. workers: local processes when no executor is
     given (None = all cores); does not change the result.
     """
@@ -89,6 +95,7 @@ class BuildSettings:
     n_starts: int = 4
     nugget: float = 1e-10
     reference_load: bool = True
+    load_ratio_pad: float | None = 0.1
     static: StaticSettings = field(default_factory=StaticSettings)
     chunk_size: int = 4
     workers: int | None = None
@@ -100,6 +107,8 @@ class BuildSettings:
         object.__setattr__(self, "correlations", tuple(str(c) for c in self.correlations))
         if not (1 <= self.n_initial <= self.n_candidates):
             raise ValueError(f"BuildSettings: need 1 <= n_initial ({self.n_initial}) <= n_candidates ({self.n_candidates})")
+        if self.load_ratio_pad is not None and not (np.isfinite(self.load_ratio_pad) and self.load_ratio_pad >= 0):
+            raise ValueError(f"BuildSettings.load_ratio_pad must be >= 0 or None, got {self.load_ratio_pad!r}")
         if not (np.isfinite(self.margin) and self.margin >= 0):
             raise ValueError(f"BuildSettings.margin must be >= 0, got {self.margin!r}")
         bad = [t for t in self.trends if t not in (0, 1, 2, 3)]
@@ -233,7 +242,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
             return build_surrogate(baseline, contact, out_dir, settings, ex, progress)
 
     from kneesim.surrogate.kriging import n_trend_terms
-    from kneesim.surrogate.model import SurrogateContactModel, reduce_poses, save_surrogate
+    from kneesim.surrogate.model import SurrogateContactModel, load_ratio_box, reduce_poses, save_surrogate
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -241,7 +250,10 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     space = DesignSpace.from_result(baseline, pad=settings.sample_pad)
     cand = candidates(space, settings)
     source_desc = describe_source(contact)
-    result_settings = {k: v for k, v in settings.to_dict().items() if k not in ("workers", "chunk_size")}
+    # The store holds static analyses: settings that only change the final fits (not which
+    # analyses run, nor where they start) stay out of its fingerprint, so a build that changes
+    # them alone reuses every analysis.
+    result_settings = {k: v for k, v in settings.to_dict().items() if k not in _NOT_IN_FINGERPRINT}
     fingerprint = hashlib.sha256(json.dumps(
         {"contact": source_desc, "design_space": space.to_dict(), "settings": result_settings,
          "candidates": hashlib.sha256(cand.tobytes()).hexdigest()}, sort_keys=True).encode()).hexdigest()
@@ -313,8 +325,10 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         "baseline_equilibrium_machine_q": (baseline.settings or {}).get("equilibrium_machine_q"),
     }
     training = {k: tr[k] for k in ("indices", "inputs", "poses", "loads")}
+    ratios = None if settings.load_ratio_pad is None else load_ratio_box(tr["loads"], settings.load_ratio_pad)
     model = SurrogateContactModel({n: models[n] for n in ("Fy", "Tx")},
-                                  {n: models[n] for n in OUTPUT_NAMES}, meta, training, reference_load=reference)
+                                  {n: models[n] for n in OUTPUT_NAMES}, meta, training, reference_load=reference,
+                                  load_ratio_box=ratios)
     save_surrogate(model, out_dir)
     failed = [r for r in all_done.values() if not r.ok]
     report = {

@@ -10,7 +10,7 @@ Layout of ``data = pack_surrogate(model)`` (float64; integers stored as exact fl
 
 ====================  =====================================================================
 ``data[0]``           ``PACK_MAGIC`` (7040627.0, "kns"), checked on every call
-``data[1]``           ``PACK_VERSION`` (2.0)
+``data[1]``           ``PACK_VERSION`` (3.0)
 ``data[2]``           ``s0``: offset of the scratch area (= payload length)
 ``data[3]``           scratch length (12 + the largest record's scratch, n + p + d)
 ``data[4]``           total length ``len(data)``
@@ -21,6 +21,8 @@ Layout of ``data = pack_surrogate(model)`` (float64; integers stored as exact fl
 ``data[13]``          offset of the reference load (Fy_ref N, Tx_ref N·mm), 0 if the model has none
 ``data[14:16]``       offsets of the records yt, xr (inverse models giving the reference-load
                       pose; 0 if no reference load)
+``data[16]``          offset of the load-ratio box: lower (6), upper (6) of the loads per unit
+                      Fy (``SurrogateContactModel.load_ratio_box``), 0 if the model has none
 boxes, records        one record per model, as :func:`kneesim.surrogate.kriging.pack_kriging`
                       (its ``record[4]`` is its own length; the layout is documented there:
                       header, lower, inv_range, w, beta, trend recursion, training points
@@ -47,8 +49,8 @@ from kneesim.surrogate.model import FORWARD_OUTPUTS, LOAD_OUTPUTS, REFERENCE_OUT
 __all__ = ["PACK_MAGIC", "PACK_VERSION", "PackedSurrogate", "pack_surrogate", "surrogate_loads_packed"]
 
 PACK_MAGIC = 7040627.0  # 0x6B6E73, "kns"
-PACK_VERSION = 2.0
-_HEADER = 16
+PACK_VERSION = 3.0
+_HEADER = 18
 _D = 6
 
 
@@ -69,12 +71,19 @@ def pack_surrogate(model: SurrogateContactModel) -> np.ndarray:
     blocks = boxes + records[:6]
     if model.reference_load is not None:
         blocks += [np.asarray(model.reference_load, dtype=float)] + records[6:]
+    ratio_block = None
+    if model.load_ratio_box is not None:
+        ratio_block = len(blocks)
+        blocks.append(np.concatenate([np.asarray(b, dtype=float) for b in model.load_ratio_box]))
     offsets = np.cumsum([_HEADER] + [b.size for b in blocks])[:-1]
     s0 = int(offsets[-1] + blocks[-1].size)
     scratch = 2 * _D + max(record_scratch_size(r) for r in records)
     header = np.zeros(_HEADER)
     header[:5] = PACK_MAGIC, PACK_VERSION, s0, scratch, s0 + scratch
-    header[5:5 + len(offsets)] = offsets
+    n_slots = len(blocks) - (ratio_block is not None)
+    header[5:5 + n_slots] = offsets[:n_slots]
+    if ratio_block is not None:
+        header[16] = offsets[ratio_block]
     data = np.concatenate([header] + blocks + [np.zeros(scratch)])
     assert data.size == s0 + scratch
     return data
@@ -94,6 +103,17 @@ def _inside(x, box):
         if not (box[j] <= x[j] <= box[6 + j]):
             return False
     return True
+
+
+@njit(cache=True)
+def _within_ratio(value, fy, lo, hi):
+    """value if lo <= value / fy <= hi, else fy times the nearer bound (fy > 0)."""
+    r = value / fy
+    if r < lo:
+        return fy * lo
+    if r > hi:
+        return fy * hi
+    return value
 
 
 @njit(cache=True)
@@ -124,6 +144,13 @@ def surrogate_loads_packed(pose, data, out):
         w[3] -= predict_record(z, _record(data, 15), scratch)
     fy = predict_record(w, _record(data, 7), scratch)
     tx = predict_record(w, _record(data, 8), scratch)
+    rb = int(data[16])
+    if rb > 0:  # physical loads (SurrogateContactModel.loads): lift-off, ratios per unit Fy
+        if not fy > 0.0:
+            for j in range(6):
+                out[j] = 0.0
+            return False
+        tx = _within_ratio(tx, fy, data[rb + 3], data[rb + 9])
     z[0], z[1], z[2], z[3], z[4], z[5] = fy, tx, pose[0], pose[2], pose[4], pose[5]
     out[0] = predict_record(z, _record(data, 9), scratch)
     out[1] = fy
@@ -131,6 +158,9 @@ def surrogate_loads_packed(pose, data, out):
     out[3] = tx
     out[4] = predict_record(z, _record(data, 11), scratch)
     out[5] = predict_record(z, _record(data, 12), scratch)
+    if rb > 0:
+        for j in (0, 2, 4, 5):
+            out[j] = _within_ratio(out[j], fy, data[rb + j], data[rb + 6 + j])
     fwd = int(data[5])
     inv = int(data[6])
     return _inside(w, data[fwd : fwd + 12]) and _inside(z, data[inv : inv + 12])

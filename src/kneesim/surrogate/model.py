@@ -20,8 +20,17 @@ static analyses; ``Fy`` and ``Tx`` remain functions of the six pose parameters, 
 one-dimensional load-deflection curves (LOO RMSE ~11 N and ~130 N·mm). It costs one more
 two-output Kriging evaluation per call.
 
-Queries outside the training box (the forward models' pose box, or the inverse models' input
-box) are counted, not warned about per call: ``out_of_box_count`` / ``query_count``, reset by
+Outside the training box the Kriging models continue linearly from the box face (see
+:class:`kneesim.surrogate.kriging.Kriging`'s ``extrapolation``), and, when the model has a
+``load_ratio_box`` (every build since format version 3), the loads are kept physical: no load at
+all where the predicted ``Fy <= 0`` (the femur has lifted off: a contact cannot pull), and each
+other load per unit axial load (``Fx/Fy``, ``Tx/Fy`` [mm], ...) clipped to the range the
+training set spans, padded by a fraction of it. Inside the training data's envelope this
+changes nothing; outside it, it stops an extrapolated shear force or torque from growing
+without the axial load that carries it (on the shared real implant, a surrogate simulation ran
+away at the end of swing, 170 N axial load, with ``Fx`` extrapolated to 5000 N). Queries
+outside the training box (the forward models' pose box, or the inverse models' input box) are
+counted, not warned about per call: ``out_of_box_count`` / ``query_count``, reset by
 ``reset_counters()``; a simulation reports them at its end.
 
 On disk, a model is a directory ``MODEL/``:
@@ -56,7 +65,8 @@ from kneesim.geometry.pose import validate_pose
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
 
 FORMAT = "kneesim.surrogate"
-FORMAT_VERSION = 2  # 2: optional "reference_load" (version-1 files have none and still load)
+# 2: optional "reference_load"; 3: optional "load_ratio_box" (older files have none and still load)
+FORMAT_VERSION = 3
 FORWARD_OUTPUTS = ("Fy", "Tx")  # functions of the pose (xt, yt, zt, xr, yr, zr)
 LOAD_OUTPUTS = ("Fx", "Fz", "Ty", "Tz")  # functions of SAMPLE_NAMES, used by loads()
 INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
@@ -87,13 +97,17 @@ class SurrogateContactModel:
     reference_load: ``(Fy_ref N, Tx_ref N·mm)``: the forward models take
     :meth:`reduced_pose` (pose measured from the reference-load pose; needs inverse "yt" and
     "xr"); None: they take the raw pose.
+    load_ratio_box: ``(lower (6,), upper (6,))`` bounds of the loads per unit ``Fy``
+    ``[Fx/Fy, 1, Fz/Fy, Tx/Fy mm, Ty/Fy mm, Tz/Fy mm]`` (:func:`load_ratio_box`); with it,
+    ``loads`` returns zeros where ``Fy <= 0`` and clips the ratios (module docstring). None: the
+    Kriging predictions as they are.
 
     ``loads`` reuses internal buffers: one instance is not meant to be called from several
     threads at once (processes are fine: it pickles).
     """
 
     def __init__(self, forward: dict, inverse: dict, meta: dict | None = None, training: dict | None = None,
-                 reference_load=None):
+                 reference_load=None, load_ratio_box=None):
         missing = [n for n in FORWARD_OUTPUTS if n not in forward] + [n for n in LOAD_OUTPUTS if n not in inverse]
         if reference_load is not None:
             missing += [n for n in REFERENCE_OUTPUTS if n not in inverse]
@@ -115,6 +129,14 @@ class SurrogateContactModel:
             self.reference_load = (float(ref[0]), float(ref[1]))
             self._ref = kr.KrigingStack([self.inverse[n] for n in REFERENCE_OUTPUTS])
             self._rbuf, self._zr = np.empty(2), np.empty(6)
+        self.load_ratio_box = None
+        if load_ratio_box is not None:
+            lo, hi = (np.array(b, dtype=np.float64) for b in load_ratio_box)
+            if lo.shape != (6,) or hi.shape != (6,) or not (np.isfinite(lo).all() and np.isfinite(hi).all()) \
+                    or np.any(lo > hi):
+                raise ValueError(f"load_ratio_box must be (lower (6,), upper (6,)) finite with lower <= upper, "
+                                 f"got {load_ratio_box!r}")
+            self.load_ratio_box = (lo, hi)
         # Training boxes (input units): the models' own scaling boxes.
         self.forward_box = (np.max([m.lower_ for m in self.forward.values()], axis=0),
                             np.min([m.upper_ for m in self.forward.values()], axis=0))
@@ -162,15 +184,33 @@ class SurrogateContactModel:
             q = validate_pose(pose)  # raises PoseError with the documented message
         w = self.reduced_pose(q)
         Fy, Tx = self._fwd.predict_one(w, self._fbuf)
+        self.query_count += 1
+        box = self.load_ratio_box
+        if box is not None:
+            if not Fy > 0.0:  # lifted off (the packed evaluation does the same)
+                self.out_of_box_count += 1
+                return np.zeros(6)
+            r = Tx / Fy
+            if r < box[0][3]:
+                Tx = Fy * box[0][3]
+            elif r > box[1][3]:
+                Tx = Fy * box[1][3]
         z = self._z
         z[0], z[1], z[2], z[3], z[4], z[5] = Fy, Tx, q[0], q[2], q[4], q[5]
         Fx, Fz, Ty, Tz = self._inv.predict_one(z, self._ibuf)
-        self.query_count += 1
         flo, fhi = self.forward_box
         ilo, ihi = self.inverse_box
         if (w < flo).any() or (w > fhi).any() or (z < ilo).any() or (z > ihi).any():
             self.out_of_box_count += 1
-        return np.array([Fx, Fy, Fz, Tx, Ty, Tz])
+        out = np.array([Fx, Fy, Fz, Tx, Ty, Tz])
+        if box is not None:
+            for j in (0, 2, 4, 5):  # as the packed evaluation: values inside keep their bits
+                r = out[j] / Fy
+                if r < box[0][j]:
+                    out[j] = Fy * box[0][j]
+                elif r > box[1][j]:
+                    out[j] = Fy * box[1][j]
+        return out
 
     def predict_outputs(self, inputs) -> np.ndarray:
         """Inverse-model predictions (m, k) for sample inputs (m, 6) [Fy, Tx, xt, zt, yr, zr];
@@ -180,7 +220,26 @@ class SurrogateContactModel:
 
     def __reduce__(self):
         return (_from_parts, (_parts(self.forward), _parts(self.inverse), self.meta, self.training,
-                              self.reference_load))
+                              self.reference_load, self.load_ratio_box))
+
+
+def load_ratio_box(loads, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds (lower (6,), upper (6,)) of the loads per unit axial load over ``loads`` (n, 6)
+    [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] (all ``Fy > 0``): ``[Fx/Fy, 1, Fz/Fy, Tx/Fy mm, Ty/Fy mm,
+    Tz/Fy mm]``, each range widened by ``pad`` (fraction of it) on both sides."""
+    L = np.asarray(loads, dtype=np.float64)
+    if L.ndim != 2 or L.shape[1] != 6 or L.shape[0] < 1:
+        raise ValueError(f"load_ratio_box: loads must be (n, 6), got shape {L.shape}")
+    if not np.all(L[:, 1] > 0):
+        raise ValueError("load_ratio_box: every training load needs Fy > 0")
+    if not (np.isfinite(pad) and pad >= 0):
+        raise ValueError(f"load_ratio_box: pad must be >= 0, got {pad!r}")
+    ratios = L / L[:, 1:2]
+    lo, hi = ratios.min(axis=0), ratios.max(axis=0)
+    widen = pad * (hi - lo)
+    lo, hi = lo - widen, hi + widen
+    lo[1] = hi[1] = 1.0
+    return lo, hi
 
 
 def reduce_poses(poses, inverse: dict, reference_load) -> np.ndarray:
@@ -201,10 +260,12 @@ def _parts(models: dict) -> dict:
     return {n: m.to_dict() for n, m in models.items()}
 
 
-def _from_parts(forward: dict, inverse: dict, meta: dict, training: dict, reference_load=None) -> SurrogateContactModel:
+def _from_parts(forward: dict, inverse: dict, meta: dict, training: dict, reference_load=None,
+                load_ratio_box=None) -> SurrogateContactModel:
     K = _kriging_module().Kriging
     return SurrogateContactModel({n: K.from_dict(d) for n, d in forward.items()},
-                                 {n: K.from_dict(d) for n, d in inverse.items()}, meta, training, reference_load)
+                                 {n: K.from_dict(d) for n, d in inverse.items()}, meta, training, reference_load,
+                                 load_ratio_box)
 
 
 # ------------------------------------------------------------------------ file format
@@ -248,11 +309,13 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
     _write_npz(tmp, arrays)
     digest = _sha256(tmp)
     os.replace(tmp, path / ARRAYS_NPZ)
-    meta = {k: v for k, v in model.meta.items() if k not in ("format", "format_version", "models", "reference_load")}
+    meta = {k: v for k, v in model.meta.items()
+            if k not in ("format", "format_version", "models", "reference_load", "load_ratio_box")}
     doc = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "kneesim_version": __version__,
         **meta,
         "reference_load": None if model.reference_load is None else list(model.reference_load),
+        "load_ratio_box": None if model.load_ratio_box is None else [b.tolist() for b in model.load_ratio_box],
         "models": models,
         "training": sorted(k for k in _TRAIN_KEYS if k in model.training),
         "arrays_file": ARRAYS_NPZ, "arrays_sha256": digest,
@@ -317,8 +380,9 @@ def load_surrogate(path) -> SurrogateContactModel:
     except KeyError as exc:
         raise SurrogateFileError(f"{apath}: missing training array {exc}") from None
     meta = {k: v for k, v in doc.items()
-            if k not in ("models", "training", "arrays_file", "arrays_sha256", "reference_load")}
+            if k not in ("models", "training", "arrays_file", "arrays_sha256", "reference_load", "load_ratio_box")}
     try:
-        return SurrogateContactModel(forward, inverse, meta, training, doc.get("reference_load"))
+        return SurrogateContactModel(forward, inverse, meta, training, doc.get("reference_load"),
+                                     doc.get("load_ratio_box"))
     except ValueError as exc:
         raise SurrogateFileError(f"{jpath}: {exc}") from exc
