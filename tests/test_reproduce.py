@@ -132,3 +132,26 @@ def test_an_incomplete_surrogate_run_meets_no_seed_figure_and_the_report_says_wh
     assert "did not complete" in md and "t = 0 to 0.42 s" in md and "not measured" in md
     assert "did not complete" not in render_markdown({**report, "seed_bounds": report["seed_bounds"]["check"]})
     assert report["surrogate_simulation"]["complete"] is True
+
+
+def test_reduced_study_on_the_real_implant_completes_the_cycle(dm_dir, tmp_path):
+    """The shared real implant (Grand Challenge DM) end to end, reduced: its surrogate is far less
+    accurate than the built-in implant's (docs/surrogate.md, "The real implant"), but the
+    study must run through and its surrogate simulation finish the cycle (before the
+    out-of-data handling it ran away in late swing)."""
+    from kneesim.contact.spec import ImplantSpec
+
+    implant = ImplantSpec(kind="files", femoral=str(dm_dir / "femoral_component_contact.stl"),
+                          insert=str(dm_dir / "tibial_insert_contact.stl"), units="m", seat=True)
+    settings = StudySettings(contact=ContactSpec(implant=implant, grid=(31, 17)), build=SMALL.build)
+    report = reproduce(tmp_path, settings, workers=1, progress=False)
+    assert report["surrogate_simulation"] == {"status": "ok", "message": "", "complete": True}
+    assert report["compared_t_span_s"] == [0.0, 1.0]
+    assert report["implant"].startswith("femoral_component_contact.stl")
+    assert report["speedup"] > 1.0
+    for name in ("report.md", "figure1.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    # coarse tracking (measured: Fy 72 N, xt 0.97 mm RMSE at this size; the full study: README)
+    peak = 2600.0
+    assert report["rmse"]["Fy_N"] < 0.06 * peak
+    assert max(report["rmse"][c] for c in ("xt_mm", "yt_mm", "zt_mm")) < 2.5
