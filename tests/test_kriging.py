@@ -102,6 +102,22 @@ def test_linear_extrapolation_continues_from_the_box_face(correlation):
 
 
 @pytest.mark.parametrize("correlation", CORRELATIONS)
+def test_predictor_gradient_matches_finite_differences(correlation):
+    x = sample(40, 5)
+    y = smooth(x)
+    model = Kriging(trend=3, correlation=correlation, theta=np.array([0.4, 0.6, 0.9])).fit(x, y)
+    u = np.random.default_rng(6).random((5, 3)) * 0.8 + 0.1
+    value, grad = model._predict_unit_gradient(u)
+    np.testing.assert_allclose(value, model._predict_unit(u), rtol=1e-12, atol=1e-12)
+    h = 1e-6
+    for j in range(3):
+        step = np.zeros(3)
+        step[j] = h
+        fd = (model._predict_unit(u + step) - model._predict_unit(u - step)) / (2 * h)
+        np.testing.assert_allclose(grad[:, j], fd, rtol=1e-5, atol=1e-6 * np.abs(grad).max())
+
+
+@pytest.mark.parametrize("correlation", CORRELATIONS)
 @pytest.mark.parametrize("trend", [0, 2])
 def test_closed_form_loo_equals_brute_force(correlation, trend):
     x = sample(30, 3)
@@ -203,11 +219,10 @@ def test_compiled_predictor_equals_predict():
     stacked = np.array([stack.predict_one(p) for p in x_new])
     for i, model in enumerate(models):
         ref = model.predict(x_new)
-        # some queries are outside the box: the linear continuation's one-sided slope turns
-        # ~1e-15 rounding differences between the two predictors into ~1e-11
-        np.testing.assert_allclose(stacked[:, i], ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
-        np.testing.assert_allclose([model.predict_one(p) for p in x_new], ref, rtol=1e-10,
-                                   atol=1e-10 * np.abs(ref).max())
+        # some queries are outside the box: both continue along the analytic gradient
+        np.testing.assert_allclose(stacked[:, i], ref, rtol=1e-11, atol=1e-12 * np.abs(ref).max())
+        np.testing.assert_allclose([model.predict_one(p) for p in x_new], ref, rtol=1e-11,
+                                   atol=1e-12 * np.abs(ref).max())
 
 
 @pytest.mark.parametrize("correlation", CORRELATIONS)

@@ -172,9 +172,7 @@ def test_predict_one_equals_predict_in_6d(correlation, trend):
     q = _queries(30, 7, margin=0.3)
     ref = m.predict(q)
     got = np.array([m.predict_one(p) for p in q])
-    # queries outside the box: the linear continuation's one-sided slope (step 1e-3) turns the
-    # two predictors' ~1e-15 rounding differences into ~1e-11
-    np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
 
 
 @pytest.fixture(scope="module")

@@ -29,6 +29,21 @@ def _percent(result: SimulationResult, period_s: float) -> np.ndarray:
     return 100.0 * t / period_s
 
 
+def _pressure_summary(ax, grid: ElementGrid, p: np.ndarray) -> None:
+    """Per-compartment figures of the pressure map as text: axial force (N, from pressure x
+    area x the normal's y part), contact area (mm^2), peak pressure (MPa)."""
+    ax.axis("off")
+    lines = ["At peak axial load (EF):", ""]
+    for comp, label in ((MEDIAL, "medial"), (LATERAL, "lateral")):
+        sel = (grid.compartment == comp) & (p > 0)
+        fy = float(np.sum(p[sel] * grid.areas[sel] * grid.normals[sel, 1]))
+        area = float(np.sum(grid.areas[sel]))
+        peak = float(p[sel].max()) if sel.any() else 0.0
+        lines += [f"{label}:  {fy:,.0f} N on {area:,.0f} mm²", f"    peak {peak:.1f} MPa", ""]
+    ax.text(0.0, 0.9, "\n".join(lines), va="top", ha="left", fontsize=11, family="monospace",
+            transform=ax.transAxes)
+
+
 def plot_figure1(
     results: dict[str, SimulationResult],
     path: Path,
@@ -42,8 +57,9 @@ def plot_figure1(
     pressure: optional ``(grid, pressure_MPa (n,), time_s)``: the EF pressure map drawn below.
     """
     rows = 5 if pressure is not None else 4
-    fig = plt.figure(figsize=(13, 3.0 * rows), constrained_layout=True)
-    gs = fig.add_gridspec(rows, 3)
+    heights = [1.0] * 4 + ([1.5] if pressure is not None else [])
+    fig = plt.figure(figsize=(13, 3.0 * sum(heights)), constrained_layout=True)
+    gs = fig.add_gridspec(rows, 3, height_ratios=heights)
     names = list(POSE_NAMES) + list(LOAD_NAMES)
     units = list(POSE_UNITS) + list(LOAD_UNITS)
     percent = {label: _percent(res, period_s) for label, res in results.items()}
@@ -62,7 +78,8 @@ def plot_figure1(
             ax.legend(fontsize=9)
     if pressure is not None:
         grid, p, t = pressure
-        ax = fig.add_subplot(gs[4, :])
+        ax = fig.add_subplot(gs[4, :2])
+        ax.set_anchor("W")
         vmax = max(float(np.max(p)), 1e-9)
         sc = None
         for comp in (MEDIAL, LATERAL):
@@ -77,6 +94,7 @@ def plot_figure1(
         ax.set_ylabel("x, posterior to anterior (mm)")
         ax.set_title(f"EF contact pressure at peak axial load (t = {t:.3f} s), both compartments")
         fig.colorbar(sc, ax=ax, label="pressure (MPa)", shrink=0.9)
+        _pressure_summary(fig.add_subplot(gs[4, 2]), grid, p)
     if title:
         fig.suptitle(title)
     path = Path(path)

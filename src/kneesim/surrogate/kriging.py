@@ -65,10 +65,6 @@ __all__ = [
 
 CORRELATIONS = ("gaussian", "exponential", "matern52")
 EXTRAPOLATIONS = ("linear", "kriging")
-# Linear extrapolation: the slope at the box face is the one-sided difference over this step
-# inward (unit-box units, i.e. 1e-3 of the input's range): small against every fitted length
-# scale (theta >= 1e-2), large against rounding (the predictor is accurate to ~1e-12 relative).
-_EXTRAPOLATION_STEP = 1e-3
 _CODE = {"gaussian": 0, "exponential": 1, "matern52": 2}
 _SQRT5 = math.sqrt(5.0)
 _FORMAT = "kneesim.kriging"
@@ -126,6 +122,32 @@ def _correlation_from_s(code: int, s: np.ndarray) -> np.ndarray:
         return np.exp(-s)
     r = np.sqrt(s)
     return (1.0 + _SQRT5 * r + (5.0 / 3.0) * s) * np.exp(-_SQRT5 * r)
+
+
+def _trend_gradient(c: np.ndarray, exponents: np.ndarray, j: int) -> np.ndarray:
+    """d basis / d c_j (m, p) at centred coordinates c (m, d)."""
+    e = exponents[:, j]
+    lowered = exponents.copy()
+    lowered[:, j] = np.maximum(e - 1, 0)
+    return _trend_matrix(c, lowered) * e
+
+
+def _correlation_gradient(code: int, u: np.ndarray, u_train: np.ndarray, theta: np.ndarray):
+    """R (m, n) and dR/du_j (d, m, n) between scaled points u (m, d) and u_train (n, d)."""
+    h = (u[:, None, :] - u_train[None, :, :]) / theta  # (m, n, d), h_j / theta_j
+    if code == 1:
+        R = np.exp(-np.abs(h).sum(axis=2))
+        return R, np.moveaxis(-np.sign(h) / theta * R[:, :, None], 2, 0)
+    s = (h * h).sum(axis=2)
+    if code == 0:
+        R = np.exp(-0.5 * s)
+        factor = R  # dR/du_j = -h_j/theta_j^2 R
+    else:
+        q = _SQRT5 * np.sqrt(s)
+        e = np.exp(-q)
+        R = (1.0 + q + q * q / 3.0) * e
+        factor = (5.0 / 3.0) * (1.0 + q) * e  # dR/du_j = -(5/3)(1 + q) e^-q h_j/theta_j^2
+    return R, np.moveaxis(-(h / theta) * factor[:, :, None], 2, 0)
 
 
 @dataclass(frozen=True)
@@ -253,8 +275,8 @@ class Kriging:
         data's min/max per column.
     maxiter : L-BFGS-B iteration limit per start.
     extrapolation : "linear" (default) or "kriging": what ``predict`` gives outside the input
-        box. "linear": the value at the nearest box point plus the one-sided slope there (the
-        Kriging predictor continued linearly from the box face, see ``_EXTRAPOLATION_STEP``);
+        box. "linear": the value at the nearest box point plus its gradient there times the
+        distance past the face (the predictor continued linearly from the box face);
         "kriging": the raw predictor, which outside the data reverts to the polynomial trend
         (a cubic trend then grows cubically). Inside the box both are identical.
     blas_threads : BLAS threads while fitting (default 1; None leaves the library default).
@@ -440,15 +462,24 @@ class Kriging:
         if self.extrapolation == "kriging":
             return self._predict_unit(u)
         c = np.clip(u, 0.0, 1.0)
-        out = self._predict_unit(c)
         excess = u - c  # signed distance past the face, per input (0 inside)
-        rows, cols = np.nonzero(excess)
-        if rows.size:
-            inward = c[rows].copy()
-            inward[np.arange(rows.size), cols] -= np.sign(excess[rows, cols]) * _EXTRAPOLATION_STEP
-            slope = (out[rows] - self._predict_unit(inward)) / _EXTRAPOLATION_STEP
-            np.add.at(out, rows, slope * np.abs(excess[rows, cols]))
+        out_rows = np.flatnonzero(np.any(excess != 0.0, axis=1))
+        out = self._predict_unit(c)
+        if out_rows.size:
+            value, grad = self._predict_unit_gradient(c[out_rows])
+            out[out_rows] = value + np.einsum("md,md->m", grad, excess[out_rows])
         return out
+
+    def _predict_unit_gradient(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The predictor (m,) and its gradient (m, d) with respect to u at points u (m, d) in
+        unit-box coordinates (analytic; used for the linear continuation)."""
+        u_train = self._scaled(self.X_)
+        R, dR = _correlation_gradient(_CODE[self.correlation], u, u_train, self.theta_)
+        c = 2.0 * u - 1.0
+        value = _trend_matrix(c, self.exponents_) @ self.beta_ + R @ self.alpha_
+        grad = np.column_stack([2.0 * (_trend_gradient(c, self.exponents_, j) @ self.beta_) + dR[j] @ self.alpha_
+                                for j in range(u.shape[1])])
+        return value, grad
 
     def _predict_unit(self, u: np.ndarray) -> np.ndarray:
         """The Kriging predictor (m,) at points u (m, d) in the unit box coordinates."""
@@ -703,8 +734,8 @@ def pack_kriging(model: "Kriging") -> np.ndarray:
 
 
 def record_scratch_size(record: np.ndarray) -> int:
-    """Floats of scratch that :func:`predict_record` needs for ``record``: n + p + 3 d."""
-    return int(record[2] + record[3] + 3 * record[1])
+    """Floats of scratch that :func:`predict_record` needs for ``record``: n + 2 p + 4 d."""
+    return int(record[2] + 2 * record[3] + 4 * record[1])
 
 
 @njit(cache=True, fastmath=_FASTMATH)
@@ -738,8 +769,8 @@ def predict_record(x, rec, scratch):
     rec: the model's record (a slice of a larger array is fine); scratch: >=
     ``record_scratch_size(rec)`` float64, overwritten. Allocates nothing, so it can run inside a
     numba cfunc on raw-pointer arrays. Outside the input box a record with linear extrapolation
-    (``rec[5]``) is continued linearly from the nearest box point, as ``Kriging.predict``: one
-    extra evaluation per input past the box."""
+    (``rec[5]``) is continued linearly from the nearest box point along the analytic gradient
+    there, as ``Kriging.predict`` (one evaluation with its gradient instead of a plain one)."""
     d = int(rec[1])
     n = int(rec[2])
     p = int(rec[3])
@@ -755,16 +786,138 @@ def predict_record(x, rec, scratch):
     v = scratch[n + p + 2 * d : n + p + 3 * d]
     for j in range(d):
         v[j] = min(max(u[j], 0.0), 1.0)
-    value = _predict_scaled(v, rec, scratch)
-    at_face = value
+    grad = scratch[n + p + 3 * d : n + p + 4 * d]
+    value = _predict_scaled_gradient(v, rec, scratch, grad)
     for j in range(d):
-        excess = u[j] - v[j]
-        if excess != 0.0:
-            step = _EXTRAPOLATION_STEP if excess > 0.0 else -_EXTRAPOLATION_STEP
-            v[j] -= step
-            slope = (at_face - _predict_scaled(v, rec, scratch)) / step
-            v[j] += step
-            value += slope * excess
+        value += grad[j] * (u[j] - v[j])
+    return value
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _sign(a):
+    return 1.0 if a > 0.0 else (-1.0 if a < 0.0 else 0.0)
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _correlation_gradient6(code, u, w, ut, alpha, n, grad):
+    """d = 6: sum_i alpha_i R_i and its gradient (written to grad (6,)) in one fused pass, one
+    loop per code with six accumulators, so that it vectorises like the plain predictor."""
+    u0, u1, u2, u3, u4, u5 = u[0] * w[0], u[1] * w[1], u[2] * w[2], u[3] * w[3], u[4] * w[4], u[5] * w[5]
+    r0, r1, r2 = ut[0:n], ut[n : 2 * n], ut[2 * n : 3 * n]
+    r3, r4, r5 = ut[3 * n : 4 * n], ut[4 * n : 5 * n], ut[5 * n : 6 * n]
+    value = g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+    if code == 0:  # dR/du_j = -2 a_j w_j R
+        for i in range(n):
+            a0, a1, a2, a3, a4, a5 = u0 - r0[i], u1 - r1[i], u2 - r2[i], u3 - r3[i], u4 - r4[i], u5 - r5[i]
+            f = alpha[i] * _expneg(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3 + a4 * a4 + a5 * a5)
+            value += f
+            g0 += f * a0
+            g1 += f * a1
+            g2 += f * a2
+            g3 += f * a3
+            g4 += f * a4
+            g5 += f * a5
+        scale = -2.0
+    elif code == 1:  # dR/du_j = -sign(a_j) w_j R
+        for i in range(n):
+            a0, a1, a2, a3, a4, a5 = u0 - r0[i], u1 - r1[i], u2 - r2[i], u3 - r3[i], u4 - r4[i], u5 - r5[i]
+            f = alpha[i] * _expneg(abs(a0) + abs(a1) + abs(a2) + abs(a3) + abs(a4) + abs(a5))
+            value += f
+            g0 += f * _sign(a0)
+            g1 += f * _sign(a1)
+            g2 += f * _sign(a2)
+            g3 += f * _sign(a3)
+            g4 += f * _sign(a4)
+            g5 += f * _sign(a5)
+        scale = -1.0
+    else:  # R = (1 + q + q^2/3) e^-q; dR/du_j = -(1 + q)/3 e^-q a_j w_j
+        for i in range(n):
+            a0, a1, a2, a3, a4, a5 = u0 - r0[i], u1 - r1[i], u2 - r2[i], u3 - r3[i], u4 - r4[i], u5 - r5[i]
+            sq = a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3 + a4 * a4 + a5 * a5
+            q = math.sqrt(sq)
+            e = alpha[i] * _expneg(q)
+            value += (1.0 + q + sq * (1.0 / 3.0)) * e
+            f = (1.0 + q) * e
+            g0 += f * a0
+            g1 += f * a1
+            g2 += f * a2
+            g3 += f * a3
+            g4 += f * a4
+            g5 += f * a5
+        scale = -1.0 / 3.0
+    grad[0], grad[1], grad[2] = scale * w[0] * g0, scale * w[1] * g1, scale * w[2] * g2
+    grad[3], grad[4], grad[5] = scale * w[3] * g3, scale * w[4] * g4, scale * w[5] * g5
+    return value
+
+
+@njit(cache=True)
+def _predict_scaled_gradient(u, rec, scratch, grad):
+    """The predictor of ``rec`` at u (d,) in unit-box coordinates, and its gradient with respect
+    to u written to grad (d,) (analytic, as ``Kriging._predict_unit_gradient``), for the
+    linear continuation outside the box: d = 6 in one fused pass (_correlation_gradient6),
+    other d in a plain loop. Uses scratch[n:n + p + d] and scratch[n + p + 4d : n + 2p + 4d]."""
+    code = int(rec[0])
+    d = int(rec[1])
+    n = int(rec[2])
+    p = int(rec[3])
+    o = _REC_HEADER
+    w = rec[o + 2 * d : o + 3 * d]
+    o += 3 * d
+    beta, parent, var = rec[o : o + p], rec[o + p : o + 2 * p], rec[o + 2 * p : o + 3 * p]
+    o += 3 * p
+    ut = rec[o : o + d * n]
+    alpha = rec[o + d * n : o + d * n + n]
+    basis = scratch[n : n + p]
+    c = scratch[n + p : n + p + d]
+    db = scratch[n + p + 4 * d : n + 2 * p + 4 * d]
+    if d == 6:
+        value = _correlation_gradient6(code, u, w, ut, alpha, n, grad)
+    else:
+        value = _correlation_gradient_general(code, u, w, ut, alpha, n, d, grad)
+    for j in range(d):
+        c[j] = 2.0 * u[j] - 1.0
+    basis[0] = 1.0
+    value += beta[0]
+    for m in range(1, p):
+        basis[m] = basis[int(parent[m])] * c[int(var[m])]
+        value += beta[m] * basis[m]
+    for j in range(d):  # d basis / d c_j by the same recursion; d c / d u = 2
+        db[0] = 0.0
+        g = 0.0
+        for m in range(1, p):
+            k = int(parent[m])
+            db[m] = db[k] * c[int(var[m])] + (basis[k] if int(var[m]) == j else 0.0)
+            g += beta[m] * db[m]
+        grad[j] += 2.0 * g
+    return value
+
+
+@njit(cache=True)
+def _correlation_gradient_general(code, u, w, ut, alpha, n, d, grad):
+    """Any d: sum_i alpha_i R_i, and its gradient written to grad (d,)."""
+    value = 0.0
+    for j in range(d):
+        grad[j] = 0.0
+    for i in range(n):
+        s = 0.0
+        for j in range(d):
+            a = w[j] * u[j] - ut[j * n + i]
+            s += abs(a) if code == 1 else a * a
+        if code == 2:  # R = (1 + q + q^2/3) e^-q, dR/du_j = -(1 + q)/3 e^-q a_j w_j
+            q = math.sqrt(s)
+            e = _expneg(q)
+            value += alpha[i] * (1.0 + q + s / 3.0) * e
+            f = -alpha[i] * (1.0 + q) * e / 3.0
+        else:  # R = e^-s; dR/du_j = -2 a_j w_j R (gaussian), -sign(a_j) w_j R (exponential)
+            e = _expneg(s)
+            value += alpha[i] * e
+            f = -alpha[i] * e * (1.0 if code == 1 else 2.0)
+        for j in range(d):
+            a = w[j] * u[j] - ut[j * n + i]
+            if code == 1:
+                grad[j] += f * w[j] * _sign(a)
+            else:
+                grad[j] += f * a * w[j]
     return value
 
 
