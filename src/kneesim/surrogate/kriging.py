@@ -787,9 +787,10 @@ def predict_record(x, rec, scratch):
     for j in range(d):
         v[j] = min(max(u[j], 0.0), 1.0)
     grad = scratch[n + p + 3 * d : n + p + 4 * d]
-    value = _predict_scaled_gradient(v, rec, scratch, grad)
+    value = _predict_scaled_gradient(v, u, rec, scratch, grad)
     for j in range(d):
-        value += grad[j] * (u[j] - v[j])
+        if u[j] != v[j]:
+            value += grad[j] * (u[j] - v[j])
     return value
 
 
@@ -851,11 +852,13 @@ def _correlation_gradient6(code, u, w, ut, alpha, n, grad):
 
 
 @njit(cache=True)
-def _predict_scaled_gradient(u, rec, scratch, grad):
+def _predict_scaled_gradient(u, query, rec, scratch, grad):
     """The predictor of ``rec`` at u (d,) in unit-box coordinates, and its gradient with respect
     to u written to grad (d,) (analytic, as ``Kriging._predict_unit_gradient``), for the
     linear continuation outside the box: d = 6 in one fused pass (_correlation_gradient6),
-    other d in a plain loop. Uses scratch[n:n + p + d] and scratch[n + p + 4d : n + 2p + 4d]."""
+    other d in a plain loop. The trend's share of grad[j] is formed only where query[j] !=
+    u[j] (the inputs past the box; elsewhere grad[j] is not needed and left partial). Uses
+    scratch[n:n + p + d] and scratch[n + p + 4d : n + 2p + 4d]."""
     code = int(rec[0])
     d = int(rec[1])
     n = int(rec[2])
@@ -882,6 +885,8 @@ def _predict_scaled_gradient(u, rec, scratch, grad):
         basis[m] = basis[int(parent[m])] * c[int(var[m])]
         value += beta[m] * basis[m]
     for j in range(d):  # d basis / d c_j by the same recursion; d c / d u = 2
+        if query[j] == u[j]:
+            continue
         db[0] = 0.0
         g = 0.0
         for m in range(1, p):
