@@ -68,6 +68,21 @@ def _fingerprint(out):
     return json.loads((out / STORE_NAME).read_text().splitlines()[0])["fingerprint"]
 
 
+def test_models_are_boxed_to_the_sampling_box(built):
+    out, model, report = built
+    space = DesignSpace.from_dict(json.loads((out / "build_report.json").read_text())["design_space"])
+    lo, hi = space.sample_box
+    for m in model.inverse.values():  # inputs Fy, Tx, xt, zt, yr, zr: all sampled
+        assert np.all(m.lower_ <= lo) and np.all(m.upper_ >= hi)
+        assert np.all(m.lower_ >= np.minimum(lo, m.X_.min(axis=0)))
+    for m in model.forward.values():  # xt, zt, yr, zr sampled; reduced yt, xr: the data's range
+        assert np.all(m.lower_[[0, 2, 4, 5]] <= lo[2:]) and np.all(m.upper_[[0, 2, 4, 5]] >= hi[2:])
+        assert np.array_equal(m.lower_[[1, 3]], m.X_[:, [1, 3]].min(axis=0))
+    # so a query at the sampling box's corner is "inside" for the inverse models
+    corner = np.array(hi)
+    assert np.all(model.inverse_box[1] >= corner)
+
+
 def test_fit_only_settings_reuse_every_static_analysis(built, baseline, tmp_path):
     import shutil
 

@@ -66,9 +66,9 @@ def test_reduced_pose_is_measured_from_the_reference_load_pose(built):
     span = np.ptp(model.training["loads"], axis=0)
     assert abs(exact[1] - fy_ref) < 0.03 * span[1]
     assert abs(model.loads(ref)[1] - exact[1]) < 0.03 * span[1]
-    # Vectorised and single-pose forms agree.
+    # Vectorised and single-pose forms agree (numpy and compiled sums: ~1e-12 mm / deg).
     np.testing.assert_allclose(model.reduced_poses(np.vstack([q, ref])), np.vstack([model.reduced_pose(q), w]),
-                               rtol=1e-12, atol=1e-12)
+                               rtol=1e-12, atol=1e-10)
 
 
 def test_out_of_box_queries_are_counted(built):

@@ -55,6 +55,8 @@ ALL_CORRELATIONS = ("gaussian", "exponential", "matern52")
 # the reference-load pose it ranks last for all eight outputs (LOO table in docs/surrogate.md)
 # while costing 1/6 of the fitting time. It stays available: BuildSettings(correlations=...).
 SMOOTH_CORRELATIONS = ("gaussian", "matern52")
+# The forward models' inputs (the pose, yt and xr possibly reduced): which are sampled directly.
+FORWARD_COLUMNS = ("xt", None, "zt", None, "yr", "zr")
 # BuildSettings fields that change neither which static analyses run nor their start points.
 _NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
                        "fit_initial_forward")
@@ -165,15 +167,32 @@ def _fit_pair(X, y, trend: int, correlation: str, kw: dict):
     return model.to_dict(), table[0]
 
 
+def _input_box(X: np.ndarray, space: DesignSpace, columns) -> tuple[np.ndarray, np.ndarray]:
+    """The Kriging input box of training inputs X (n, d): for the columns named in ``columns``
+    (None: not sampled directly, e.g. the reduced yt, xr of the forward models) the data's own
+    range; for sampled ones the sampling box joined with the data's range (achieved loads may
+    pass the sampled ones by the solver tolerance). Boxing the models to the sampling box - the
+    baseline's ranges - keeps a simulation that follows the baseline inside the box, where the
+    models need no continuation (docs/surrogate.md); in the default study 14 % of the queries
+    lay between the data's range and the sampling box before."""
+    lower, upper = X.min(axis=0).copy(), X.max(axis=0).copy()
+    box_lo, box_hi = space.sample_box
+    for j, name in enumerate(columns):
+        if name is not None:
+            k = SAMPLE_NAMES.index(name)
+            lower[j], upper[j] = min(lower[j], box_lo[k]), max(upper[j], box_hi[k])
+    return lower, upper
+
+
 def _fit_outputs(jobs: dict, pairs, executor, kw: dict, progress: bool, desc: str):
-    """Fit each output of ``jobs`` {name: (X, y)} over ``pairs``; pick the lowest LOO RMSE
-    (ties: first pair). Returns ({name: Kriging}, {name: table}, {name: chosen row})."""
+    """Fit each output of ``jobs`` {name: (X, y, bounds)} over ``pairs``; pick the lowest LOO
+    RMSE (ties: first pair). Returns ({name: Kriging}, {name: table}, {name: chosen row})."""
     from tqdm.auto import tqdm
 
     from kneesim.surrogate.kriging import Kriging
 
-    futs = {(name, t, c): executor.submit(_fit_pair, X, y, t, c, kw)
-            for name, (X, y) in jobs.items() for t, c in pairs}
+    futs = {(name, t, c): executor.submit(_fit_pair, X, y, t, c, {**kw, "bounds": bounds})
+            for name, (X, y, bounds) in jobs.items() for t, c in pairs}
     done = {}
     with tqdm(total=len(futs), desc=desc, disable=not progress, unit="fit") as bar:
         for key, fut in futs.items():  # collected in submission order: deterministic
@@ -278,9 +297,12 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         trend = settings.initial_trend
         while trend > 0 and len(ok_init) <= n_trend_terms(6, trend):
             trend -= 1
-        jobs = {name: (tr["inputs"], tr["outputs"][:, j]) for j, name in enumerate(OUTPUT_NAMES)}
+        box = _input_box(tr["inputs"], space, SAMPLE_NAMES)
+        jobs = {name: (tr["inputs"], tr["outputs"][:, j], box) for j, name in enumerate(OUTPUT_NAMES)}
         if settings.fit_initial_forward:
-            jobs.update({"Fy": (tr["poses"], tr["loads"][:, 1]), "Tx": (tr["poses"], tr["loads"][:, 3])})
+            pose_box = _input_box(tr["poses"], space, FORWARD_COLUMNS)
+            jobs.update({"Fy": (tr["poses"], tr["loads"][:, 1], pose_box),
+                         "Tx": (tr["poses"], tr["loads"][:, 3], pose_box)})
         init_models, _, _ = _fit_outputs(jobs, [(trend, settings.initial_correlation)], executor, kw,
                                          progress, "Kriging fits (initial)")
         # Screening of all candidates with the initial inverse models.
@@ -304,13 +326,15 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     tr = _training(results, accepted)
     pairs = [(t, c) for c in settings.correlations for t in settings.trends]
     # Inverse models first: their yt, xr give the reference-load pose the forward models use.
-    jobs = {name: (tr["inputs"], tr["outputs"][:, j]) for j, name in enumerate(OUTPUT_NAMES)}
+    box = _input_box(tr["inputs"], space, SAMPLE_NAMES)
+    jobs = {name: (tr["inputs"], tr["outputs"][:, j], box) for j, name in enumerate(OUTPUT_NAMES)}
     models, cv_table, chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
     reference = None
     if settings.reference_load:
         reference = (float(np.mean(space.ranges["Fy"])), float(np.mean(space.ranges["Tx"])))
     reduced = reduce_poses(tr["poses"], models, reference)
-    jobs = {"Fy": (reduced, tr["loads"][:, 1]), "Tx": (reduced, tr["loads"][:, 3])}
+    pose_box = _input_box(reduced, space, FORWARD_COLUMNS)
+    jobs = {"Fy": (reduced, tr["loads"][:, 1], pose_box), "Tx": (reduced, tr["loads"][:, 3], pose_box)}
     fwd, fwd_table, fwd_chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final forward, CV)")
     models.update(fwd)
     cv_table = {**fwd_table, **cv_table}
