@@ -101,6 +101,43 @@ def test_linear_extrapolation_continues_from_the_box_face(correlation):
         Kriging(extrapolation="cubic")
 
 
+def test_continuation_modes_per_input():
+    # y = -x0 + 0.3 sin(9 x0) + x1 on [0, 1]^2: the true x0-slope is +1.7 at x0 = 0 (against the
+    # falling trend, as a fit's wiggle at a face can be) and -3.5 at x0 = 1; the x1-slope is 1
+    x = np.column_stack([np.linspace(0.0, 1.0, 40), np.random.default_rng(9).random(40)])
+    y = -x[:, 0] + 0.3 * np.sin(9.0 * x[:, 0]) + x[:, 1]
+    kw = dict(trend=1, correlation="gaussian", theta=np.array([0.15, 1.0]))
+    free = Kriging(**kw).fit(x, y)
+    ruled = Kriging(**kw, continuation=[-2.0, "constant"]).fit(x, y)
+    inside = np.random.default_rng(10).random((10, 2))
+    assert np.array_equal(ruled.predict(inside), free.predict(inside))
+
+    def slope(m, point, j, step):
+        pts = np.array([point, point])
+        pts[1, j] += step
+        for model in (free, ruled):  # compiled and numpy agree
+            np.testing.assert_allclose([model.predict_one(q) for q in pts], model.predict(pts), rtol=1e-12,
+                                       atol=1e-12)
+        return float(np.diff(m.predict(pts))[0] / step)
+
+    at0, at1 = np.array([0.0, 0.5]), np.array([1.0, 0.5])
+    assert slope(free, at0, 0, -0.5) == pytest.approx(1.7, abs=0.1)
+    assert slope(ruled, at0, 0, -0.5) == pytest.approx(-2.0, rel=1e-9)  # rising: replaced by -2
+    assert slope(free, at1, 0, 0.5) == pytest.approx(-3.4, abs=0.2)
+    assert slope(ruled, at1, 0, 0.5) == pytest.approx(slope(free, at1, 0, 0.5), rel=1e-9)  # steeper: kept
+    top = np.array([0.5, 1.0])
+    assert slope(free, top, 1, 0.5) == pytest.approx(1.0, abs=0.05)
+    assert abs(slope(ruled, top, 1, 0.5)) < 1e-12  # "constant"
+    restored = Kriging.from_dict(ruled.to_dict())
+    assert restored.continuation == (-2.0, "constant")
+    with pytest.raises(ValueError, match="continuation entries must be"):
+        Kriging(continuation=["down", "linear"])
+    with pytest.raises(ValueError, match="continuation entries must be"):
+        Kriging(continuation=[0.0, "linear"])
+    with pytest.raises(ValueError, match="continuation must have 2 entries"):
+        Kriging(continuation=["linear"] * 3, theta=np.ones(2)).fit(x, y)
+
+
 @pytest.mark.parametrize("correlation", CORRELATIONS)
 def test_predictor_gradient_matches_finite_differences(correlation):
     x = sample(40, 5)

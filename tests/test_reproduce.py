@@ -69,6 +69,23 @@ def test_second_run_reuses_every_stage_and_says_so(study, capsys):
     assert again["rmse"] == pytest.approx(first["rmse"], rel=1e-9, abs=1e-9)
 
 
+def test_an_interrupted_build_resumes_from_its_store(study, tmp_path):
+    """A build cut off in a first run (its stage not marked done) resumes from the store in the
+    second: the baseline it sees is the same (read back from the CSV in both runs)."""
+    import shutil
+
+    out, first = study
+    copy = tmp_path / "study"
+    shutil.copytree(out, copy)
+    (copy / "surrogate_model" / "stage.json").unlink()
+    shutil.rmtree(copy / "surrogate_simulation")
+    again = reproduce(copy, SMALL, workers=1, progress=False)
+    assert again["reused_stages"] == ["ef_simulation"]
+    build = json.loads((copy / "surrogate_model" / "build_report.json").read_text())
+    assert build["n_resumed_from_store"] == build["n_static_analyses"] > 0
+    assert again["rmse"] == first["rmse"]
+
+
 def test_changed_settings_rerun_the_stages_that_depend_on_them():
     changed = StudySettings(contact=SMALL.contact, build={**SMALL.build, "margin": 0.2})
     assert changed.stage_key("ef_simulation") == SMALL.stage_key("ef_simulation")

@@ -78,6 +78,12 @@ def test_models_are_boxed_to_the_sampling_box(built):
     for m in model.forward.values():  # xt, zt, yr, zr sampled; reduced yt, xr: the data's range
         assert np.all(m.lower_[[0, 2, 4, 5]] <= lo[2:]) and np.all(m.upper_[[0, 2, 4, 5]] >= hi[2:])
         assert np.array_equal(m.lower_[[1, 3]], m.X_[:, [1, 3]].min(axis=0))
+    # the forward models continue monotonically in their stiff direction: Fy falls as the
+    # femur rises (yt), Tx has one sign along xr
+    c = "constant"
+    fy, tx = model.forward["Fy"].continuation, model.forward["Tx"].continuation
+    assert fy[:1] + fy[2:] == (c,) * 5 and fy[1] < -1000.0  # N per mm of yt, falling
+    assert tx[:3] + tx[4:] == (c,) * 5 and abs(tx[3]) > 1000.0  # N·mm per deg of xr
     # so a query at the sampling box's corner is "inside" for the inverse models
     corner = np.array(hi)
     assert np.all(model.inverse_box[1] >= corner)

@@ -110,7 +110,10 @@ def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, run:
     if result.status != "ok":
         _log(f"{label} stopped early: {result.message}", progress)
     _mark_done(stage_dir, key, {"cpu_s": result.cpu_s, "simulation_status": result.status})
-    return result, json.loads(summ.read_text())
+    # Go on with the result as written (12 significant digits), exactly as a resumed run reads
+    # it: the baseline defines the design space, which the static-analysis store's fingerprint
+    # includes, so a build interrupted in a first run must see the same numbers in the second.
+    return read_trajectory_csv(traj, summ), json.loads(summ.read_text())
 
 
 def _simulation_run_kwargs(settings: StudySettings) -> dict:

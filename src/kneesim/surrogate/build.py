@@ -184,15 +184,40 @@ def _input_box(X: np.ndarray, space: DesignSpace, columns) -> tuple[np.ndarray, 
     return lower, upper
 
 
+def _stiff_continuation(X: np.ndarray, y: np.ndarray, column: int) -> tuple:
+    """Kriging ``continuation`` of a forward model past its data: along its stiff input
+    ``column`` (Fy: yt, Tx: xr) linear and at least as steep as the data's least-squares linear
+    stiffness (Fy falls as the femur rises, by at least the mean N/mm of the training set);
+    along the others constant. A surrogate queried far outside its data then still unloads as
+    the femur lifts and restores as it tilts, and nothing else extrapolates: on the real implant
+    a free continuation raised Fy to 16 kN as the femur flew off, and a merely sign-limited one
+    held 500 N (more than the applied load) on a femur 40 mm above the insert."""
+    A = np.column_stack([np.ones(len(X)), X])
+    coef = np.linalg.lstsq(A, y, rcond=None)[0][1:]
+    out: list = ["constant"] * X.shape[1]
+    out[column] = float(coef[column])
+    return tuple(out)
+
+
+def _forward_jobs(poses: np.ndarray, loads: np.ndarray, space: DesignSpace) -> dict:
+    """Fit jobs of the forward models Fy, Tx of the (reduced) pose: boxed as
+    :func:`_input_box`, continued as :func:`_stiff_continuation` (stiff input: yt, xr)."""
+    bounds = _input_box(poses, space, FORWARD_COLUMNS)
+    return {name: (poses, loads[:, col],
+                   {"bounds": bounds, "continuation": _stiff_continuation(poses, loads[:, col], stiff)})
+            for name, col, stiff in (("Fy", 1, 1), ("Tx", 3, 3))}
+
+
 def _fit_outputs(jobs: dict, pairs, executor, kw: dict, progress: bool, desc: str):
-    """Fit each output of ``jobs`` {name: (X, y, bounds)} over ``pairs``; pick the lowest LOO
-    RMSE (ties: first pair). Returns ({name: Kriging}, {name: table}, {name: chosen row})."""
+    """Fit each output of ``jobs`` {name: (X, y, options)} over ``pairs``; ``options``: extra
+    Kriging keywords (bounds, monotone). Pick the lowest LOO RMSE (ties: first pair).
+    Returns ({name: Kriging}, {name: table}, {name: chosen row})."""
     from tqdm.auto import tqdm
 
     from kneesim.surrogate.kriging import Kriging
 
-    futs = {(name, t, c): executor.submit(_fit_pair, X, y, t, c, {**kw, "bounds": bounds})
-            for name, (X, y, bounds) in jobs.items() for t, c in pairs}
+    futs = {(name, t, c): executor.submit(_fit_pair, X, y, t, c, {**kw, **options})
+            for name, (X, y, options) in jobs.items() for t, c in pairs}
     done = {}
     with tqdm(total=len(futs), desc=desc, disable=not progress, unit="fit") as bar:
         for key, fut in futs.items():  # collected in submission order: deterministic
@@ -297,12 +322,10 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         trend = settings.initial_trend
         while trend > 0 and len(ok_init) <= n_trend_terms(6, trend):
             trend -= 1
-        box = _input_box(tr["inputs"], space, SAMPLE_NAMES)
+        box = {"bounds": _input_box(tr["inputs"], space, SAMPLE_NAMES)}
         jobs = {name: (tr["inputs"], tr["outputs"][:, j], box) for j, name in enumerate(OUTPUT_NAMES)}
         if settings.fit_initial_forward:
-            pose_box = _input_box(tr["poses"], space, FORWARD_COLUMNS)
-            jobs.update({"Fy": (tr["poses"], tr["loads"][:, 1], pose_box),
-                         "Tx": (tr["poses"], tr["loads"][:, 3], pose_box)})
+            jobs.update(_forward_jobs(tr["poses"], tr["loads"], space))
         init_models, _, _ = _fit_outputs(jobs, [(trend, settings.initial_correlation)], executor, kw,
                                          progress, "Kriging fits (initial)")
         # Screening of all candidates with the initial inverse models.
@@ -326,15 +349,14 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     tr = _training(results, accepted)
     pairs = [(t, c) for c in settings.correlations for t in settings.trends]
     # Inverse models first: their yt, xr give the reference-load pose the forward models use.
-    box = _input_box(tr["inputs"], space, SAMPLE_NAMES)
+    box = {"bounds": _input_box(tr["inputs"], space, SAMPLE_NAMES)}
     jobs = {name: (tr["inputs"], tr["outputs"][:, j], box) for j, name in enumerate(OUTPUT_NAMES)}
     models, cv_table, chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
     reference = None
     if settings.reference_load:
         reference = (float(np.mean(space.ranges["Fy"])), float(np.mean(space.ranges["Tx"])))
     reduced = reduce_poses(tr["poses"], models, reference)
-    pose_box = _input_box(reduced, space, FORWARD_COLUMNS)
-    jobs = {"Fy": (reduced, tr["loads"][:, 1], pose_box), "Tx": (reduced, tr["loads"][:, 3], pose_box)}
+    jobs = _forward_jobs(reduced, tr["loads"], space)
     fwd, fwd_table, fwd_chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final forward, CV)")
     models.update(fwd)
     cv_table = {**fwd_table, **cv_table}

@@ -279,6 +279,13 @@ class Kriging:
         distance past the face (the predictor continued linearly from the box face);
         "kriging": the raw predictor, which outside the data reverts to the polynomial trend
         (a cubic trend then grows cubically). Inside the box both are identical.
+    continuation : optional (d,) entries, how the linear continuation treats each input past
+        the box: "linear" (the gradient as it is), "constant" (slope 0: the value at the face),
+        or a number s (output units per input unit): at least as steep as s in its direction,
+        i.e. slope min(gradient, s) for s < 0, max(gradient, s) for s > 0. For a load known to
+        fall or rise steeply past the data (the axial load as the femur lifts), so that a wiggle
+        or a flat spot of the fit at a face cannot extrapolate into a runaway. None: all
+        "linear".
     blas_threads : BLAS threads while fitting (default 1; None leaves the library default).
         On the 2-core machine here, multi-threaded OpenBLAS made 600x600 Cholesky/QR 4-20x
         slower than one thread (65 ms vs 2.9 ms), and parallel static analyses want the cores.
@@ -300,6 +307,7 @@ class Kriging:
         bounds=None,
         maxiter: int = 100,
         extrapolation: str = "linear",
+        continuation=None,
         blas_threads: int | None = 1,
     ):
         if trend not in (0, 1, 2, 3):
@@ -325,6 +333,15 @@ class Kriging:
             raise ValueError(f"Kriging: extrapolation must be one of {EXTRAPOLATIONS}, got {extrapolation!r}")
         self.maxiter = int(maxiter)
         self.extrapolation = extrapolation
+        if continuation is not None:
+            continuation = tuple(c if isinstance(c, str) else float(c) for c in continuation)
+            bad = [c for c in continuation
+                   if (isinstance(c, str) and c not in ("linear", "constant"))
+                   or (not isinstance(c, str) and not (math.isfinite(c) and c != 0.0))]
+            if bad:
+                raise ValueError(f"Kriging: continuation entries must be 'linear', 'constant' or a finite "
+                                 f"non-zero slope, got {bad}")
+        self.continuation = continuation
         self.blas_threads = blas_threads
         self._stack = None
 
@@ -363,6 +380,8 @@ class Kriging:
                 f"Kriging: input column(s) {flat.tolist()} have an empty range "
                 f"(lower={lower[flat]}, upper={upper[flat]}); pass bounds= or drop the column"
             )
+        if self.continuation is not None and len(self.continuation) != d:
+            raise ValueError(f"Kriging: continuation must have {d} entries, got {len(self.continuation)}")
         if self.theta is not None and (self.theta.shape != (d,) or np.any(~(self.theta > 0))):
             raise ValueError(f"Kriging: theta must be {d} positive length scales, got {self.theta}")
 
@@ -467,8 +486,25 @@ class Kriging:
         out = self._predict_unit(c)
         if out_rows.size:
             value, grad = self._predict_unit_gradient(c[out_rows])
+            if self.continuation is not None:
+                mode, limit = self._continuation_codes()
+                grad = np.where(mode == 2.0, 0.0, grad)
+                grad = np.where((mode == 3.0) & (limit < 0.0), np.minimum(grad, limit), grad)
+                grad = np.where((mode == 3.0) & (limit > 0.0), np.maximum(grad, limit), grad)
             out[out_rows] = value + np.einsum("md,md->m", grad, excess[out_rows])
         return out
+
+    def _continuation_codes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mode (d,), slope limit (d,) in output units per unit-box unit) of ``continuation``:
+        mode 0 linear, 2 constant, 3 at least as steep as the limit."""
+        d = self.lower_.shape[0]
+        mode, limit = np.zeros(d), np.zeros(d)
+        for j, c in enumerate(self.continuation):
+            if c == "constant":
+                mode[j] = 2.0
+            elif not isinstance(c, str):
+                mode[j], limit[j] = 3.0, c * (self.upper_[j] - self.lower_[j])
+        return mode, limit
 
     def _predict_unit_gradient(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The predictor (m,) and its gradient (m, d) with respect to u at points u (m, d) in
@@ -539,6 +575,7 @@ class Kriging:
             "theta_bounds": list(self.theta_bounds),
             "maxiter": self.maxiter,
             "extrapolation": self.extrapolation,
+            "continuation": None if self.continuation is None else list(self.continuation),
             "neg_log_likelihood": float(self.neg_log_likelihood_),
             "sigma2": float(self.sigma2_),
             "theta": self.theta_.copy(),
@@ -573,6 +610,7 @@ class Kriging:
             maxiter=int(data.get("maxiter", 100)),
             # files written before linear extrapolation existed keep the predictor they had
             extrapolation=str(data.get("extrapolation", "kriging")),
+            continuation=data.get("continuation"),
         )
         X = np.asarray(data["X"], dtype=np.float64)
         n, d = X.shape if X.ndim == 2 else (None, None)
@@ -687,7 +725,8 @@ def fast_expneg(arg, out):
 # One model packed in one float64 record (everything as floats, so that a whole surrogate
 # fits in one flat array that a compiled ODE right-hand side can take as a raw pointer):
 #   [0] correlation code  [1] d  [2] n  [3] p (trend terms)  [4] record length
-#   [5] extrapolation (1: linear, 0: raw Kriging predictor)  [6..7] 0
+#   [5] extrapolation (1: linear, 0: raw Kriging predictor)  [6] 1 if a continuation block
+#   (d modes, then d slope limits: Kriging._continuation_codes) ends the record  [7] 0
 #   then, from _REC_HEADER: lower (d), inv_range (d), w (d), beta (p), parent (p), var (p),
 #   ut (d, n) row-major, alpha (n).
 # w and ut carry the length scales and the correlation's constant: ut[j, i] = w_j u_ij with
@@ -729,7 +768,10 @@ def pack_kriging(model: "Kriging") -> np.ndarray:
     body = [model.lower_, 1.0 / (model.upper_ - model.lower_), w, model.beta_, parent, var, ut.ravel(), model.alpha_]
     length = _REC_HEADER + sum(b.size for b in body)
     linear = 1.0 if model.extrapolation == "linear" else 0.0
-    header = np.array([code, d, n, p, length, linear, 0, 0], dtype=np.float64)
+    if model.continuation is not None:
+        body += list(model._continuation_codes())
+        length += 2 * d
+    header = np.array([code, d, n, p, length, linear, float(model.continuation is not None), 0], dtype=np.float64)
     return np.concatenate([header] + [np.asarray(b, dtype=np.float64).ravel() for b in body])
 
 
@@ -788,9 +830,17 @@ def predict_record(x, rec, scratch):
         v[j] = min(max(u[j], 0.0), 1.0)
     grad = scratch[n + p + 3 * d : n + p + 4 * d]
     value = _predict_scaled_gradient(v, u, rec, scratch, grad)
+    cont = int(rec[4]) - 2 * d  # the continuation block, if any, ends the record
     for j in range(d):
         if u[j] != v[j]:
-            value += grad[j] * (u[j] - v[j])
+            slope = grad[j]
+            if rec[6] != 0.0:
+                mode, limit = rec[cont + j], rec[cont + d + j]
+                if mode == 2.0:
+                    slope = 0.0
+                elif mode == 3.0:
+                    slope = min(slope, limit) if limit < 0.0 else max(slope, limit)
+            value += slope * (u[j] - v[j])
     return value
 
 
