@@ -168,7 +168,7 @@ def test_reduced_study_on_the_real_implant_completes_the_cycle(dm_dir, tmp_path)
     assert report["speedup"] > 1.0
     for name in ("report.md", "figure1.png"):
         assert (tmp_path / name).stat().st_size > 0
-    # coarse tracking (measured: Fy 72 N, xt 0.97 mm RMSE at this size; the full study: README)
+    # coarse tracking (measured: Fy 62 N, xt 1.0 mm, zt 1.2 mm RMSE at this size; full study: README)
     peak = 2600.0
     assert report["rmse"]["Fy_N"] < 0.06 * peak
     assert max(report["rmse"][c] for c in ("xt_mm", "yt_mm", "zt_mm")) < 2.5
