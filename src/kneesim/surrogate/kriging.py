@@ -929,11 +929,7 @@ def _predict_scaled_gradient(u, query, rec, scratch, grad):
         value = _correlation_gradient_general(code, u, w, ut, alpha, n, d, grad)
     for j in range(d):
         c[j] = 2.0 * u[j] - 1.0
-    basis[0] = 1.0
-    value += beta[0]
-    for m in range(1, p):
-        basis[m] = basis[int(parent[m])] * c[int(var[m])]
-        value += beta[m] * basis[m]
+    value += _trend_value(c, beta, parent, var, basis)
     for j in range(d):  # d basis / d c_j by the same recursion; d c / d u = 2
         if query[j] == u[j]:
             continue
@@ -1041,9 +1037,16 @@ def _predict_scaled(u, rec, scratch):
                 acc += alpha[i] * _correlation_value(0, s[i])
     for j in range(d):
         c[j] = 2.0 * c[j] - 1.0
+    return acc + _trend_value(c, beta, parent, var, basis)
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _trend_value(c, beta, parent, var, basis):
+    """sum_m beta_m b_m(c) at centred coordinates c, the monomials by the record's recursion
+    (b_0 = 1, b_m = b_parent[m] c_var[m]), written to basis (p,) on the way."""
     basis[0] = 1.0
-    acc += beta[0]
-    for m in range(1, p):
+    acc = beta[0]
+    for m in range(1, beta.shape[0]):
         basis[m] = basis[int(parent[m])] * c[int(var[m])]
         acc += beta[m] * basis[m]
     return acc
