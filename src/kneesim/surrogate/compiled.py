@@ -12,7 +12,7 @@ Layout of ``data = pack_surrogate(model)`` (float64; integers stored as exact fl
 ``data[0]``           ``PACK_MAGIC`` (7040627.0, "kns"), checked on every call
 ``data[1]``           ``PACK_VERSION`` (3.0)
 ``data[2]``           ``s0``: offset of the scratch area (= payload length)
-``data[3]``           scratch length (12 + the largest record's scratch, n + p + d)
+``data[3]``           scratch length (12 + the largest ``record_scratch_size``)
 ``data[4]``           total length ``len(data)``
 ``data[5]``           offset of the forward box: lower (6), upper (6) [xt, yt, zt mm, xr, yr, zr deg]
 ``data[6]``           offset of the inverse box: lower (6), upper (6) [Fy N, Tx N·mm, xt, zt mm, yr, zr deg]
@@ -51,6 +51,7 @@ __all__ = ["PACK_MAGIC", "PACK_VERSION", "PackedSurrogate", "pack_surrogate", "s
 PACK_MAGIC = 7040627.0  # 0x6B6E73, "kns"
 PACK_VERSION = 3.0
 _HEADER = 18
+_RATIO_SLOT = 16  # header slot of the load-ratio box's offset
 _D = 6
 
 
@@ -83,7 +84,7 @@ def pack_surrogate(model: SurrogateContactModel) -> np.ndarray:
     n_slots = len(blocks) - (ratio_block is not None)
     header[5:5 + n_slots] = offsets[:n_slots]
     if ratio_block is not None:
-        header[16] = offsets[ratio_block]
+        header[_RATIO_SLOT] = offsets[ratio_block]
     data = np.concatenate([header] + blocks + [np.zeros(scratch)])
     assert data.size == s0 + scratch
     return data
@@ -107,7 +108,8 @@ def _inside(x, box):
 
 @njit(cache=True)
 def _within_ratio(value, fy, lo, hi):
-    """value if lo <= value / fy <= hi, else fy times the nearer bound (fy > 0)."""
+    """Compiled twin of ``kneesim.surrogate.model._within_ratio`` (value if lo <= value / fy
+    <= hi, else fy times the nearer bound; fy > 0)."""
     r = value / fy
     if r < lo:
         return fy * lo
@@ -144,7 +146,7 @@ def surrogate_loads_packed(pose, data, out):
         w[3] -= predict_record(z, _record(data, 15), scratch)
     fy = predict_record(w, _record(data, 7), scratch)
     tx = predict_record(w, _record(data, 8), scratch)
-    rb = int(data[16])
+    rb = int(data[_RATIO_SLOT])
     if rb > 0:  # physical loads (SurrogateContactModel.loads): lift-off, ratios per unit Fy
         if not fy > 0.0:
             for j in range(6):

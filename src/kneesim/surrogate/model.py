@@ -190,11 +190,7 @@ class SurrogateContactModel:
             if not Fy > 0.0:  # lifted off (the packed evaluation does the same)
                 self.out_of_box_count += 1
                 return np.zeros(6)
-            r = Tx / Fy
-            if r < box[0][3]:
-                Tx = Fy * box[0][3]
-            elif r > box[1][3]:
-                Tx = Fy * box[1][3]
+            Tx = _within_ratio(Tx, Fy, box[0][3], box[1][3])
         z = self._z
         z[0], z[1], z[2], z[3], z[4], z[5] = Fy, Tx, q[0], q[2], q[4], q[5]
         Fx, Fz, Ty, Tz = self._inv.predict_one(z, self._ibuf)
@@ -204,12 +200,8 @@ class SurrogateContactModel:
             self.out_of_box_count += 1
         out = np.array([Fx, Fy, Fz, Tx, Ty, Tz])
         if box is not None:
-            for j in (0, 2, 4, 5):  # as the packed evaluation: values inside keep their bits
-                r = out[j] / Fy
-                if r < box[0][j]:
-                    out[j] = Fy * box[0][j]
-                elif r > box[1][j]:
-                    out[j] = Fy * box[1][j]
+            for j in (0, 2, 4, 5):
+                out[j] = _within_ratio(out[j], Fy, box[0][j], box[1][j])
         return out
 
     def predict_outputs(self, inputs) -> np.ndarray:
@@ -221,6 +213,17 @@ class SurrogateContactModel:
     def __reduce__(self):
         return (_from_parts, (_parts(self.forward), _parts(self.inverse), self.meta, self.training,
                               self.reference_load, self.load_ratio_box))
+
+
+def _within_ratio(value: float, fy: float, lo: float, hi: float) -> float:
+    """value if lo <= value / fy <= hi (then its bits unchanged), else fy times the nearer
+    bound (fy > 0). The packed evaluation has the compiled twin of this rule."""
+    r = value / fy
+    if r < lo:
+        return fy * lo
+    if r > hi:
+        return fy * hi
+    return value
 
 
 def load_ratio_box(loads, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
