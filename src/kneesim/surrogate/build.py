@@ -208,9 +208,16 @@ def _forward_jobs(poses: np.ndarray, loads: np.ndarray, space: DesignSpace) -> d
             for name, col, stiff in (("Fy", 1, 1), ("Tx", 3, 3))}
 
 
+def _inverse_jobs(tr: dict, space: DesignSpace) -> dict:
+    """Fit jobs of the inverse models (OUTPUT_NAMES of the sample inputs), boxed as
+    :func:`_input_box`; ``tr``: :func:`_training`."""
+    options = {"bounds": _input_box(tr["inputs"], space, SAMPLE_NAMES)}
+    return {name: (tr["inputs"], tr["outputs"][:, j], options) for j, name in enumerate(OUTPUT_NAMES)}
+
+
 def _fit_outputs(jobs: dict, pairs, executor, kw: dict, progress: bool, desc: str):
     """Fit each output of ``jobs`` {name: (X, y, options)} over ``pairs``; ``options``: extra
-    Kriging keywords (bounds, monotone). Pick the lowest LOO RMSE (ties: first pair).
+    Kriging keywords (bounds, continuation). Pick the lowest LOO RMSE (ties: first pair).
     Returns ({name: Kriging}, {name: table}, {name: chosen row})."""
     from tqdm.auto import tqdm
 
@@ -322,8 +329,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         trend = settings.initial_trend
         while trend > 0 and len(ok_init) <= n_trend_terms(6, trend):
             trend -= 1
-        box = {"bounds": _input_box(tr["inputs"], space, SAMPLE_NAMES)}
-        jobs = {name: (tr["inputs"], tr["outputs"][:, j], box) for j, name in enumerate(OUTPUT_NAMES)}
+        jobs = _inverse_jobs(tr, space)
         if settings.fit_initial_forward:
             jobs.update(_forward_jobs(tr["poses"], tr["loads"], space))
         init_models, _, _ = _fit_outputs(jobs, [(trend, settings.initial_correlation)], executor, kw,
@@ -349,8 +355,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     tr = _training(results, accepted)
     pairs = [(t, c) for c in settings.correlations for t in settings.trends]
     # Inverse models first: their yt, xr give the reference-load pose the forward models use.
-    box = {"bounds": _input_box(tr["inputs"], space, SAMPLE_NAMES)}
-    jobs = {name: (tr["inputs"], tr["outputs"][:, j], box) for j, name in enumerate(OUTPUT_NAMES)}
+    jobs = _inverse_jobs(tr, space)
     models, cv_table, chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
     reference = None
     if settings.reference_load:
