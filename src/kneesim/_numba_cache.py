@@ -53,5 +53,5 @@ def invalidate_stale_caches(package_dir) -> int:
         tmp.write_text(digest)
         tmp.replace(marker)
     except OSError:
-        return removed
+        pass  # not writable: numba caches elsewhere (module docstring)
     return removed
