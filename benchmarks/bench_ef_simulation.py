@@ -56,7 +56,7 @@ def _stand_in(model, pose0):
     return _StandInContact(K, pose0, f0)
 
 
-@njit(cache=True)
+@njit  # not cached: it inlines kneesim code whose changes numba's cache would not see
 def _rhs_loop(n, y, loads, data, dy):
     for k in range(n):
         y[0] = 1e-9 * k  # defeat hoisting

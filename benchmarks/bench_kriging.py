@@ -65,7 +65,7 @@ def compile_cost():
     return imp_cold, first_cold, imp_warm, first_warm
 
 
-@njit(cache=True)
+@njit  # not cached (nor the loops below): they inline kneesim code whose changes numba's cache would not see
 def _loop_packed(poses, data, reps):
     """reps calls of surrogate_loads_packed, cycling through poses (m, 6), as a compiled ODE
     right-hand side makes them (no Python in between). Returns a checksum and the in-box count."""
@@ -77,7 +77,7 @@ def _loop_packed(poses, data, reps):
     return acc, inside
 
 
-@njit(cache=True)
+@njit
 def _loop_record(points, rec, scratch, reps):
     acc = 0.0
     for r in range(reps):
@@ -85,7 +85,7 @@ def _loop_record(points, rec, scratch, reps):
     return acc
 
 
-@njit(cache=True)
+@njit
 def _loop_libm_exp(args, weights, reps):
     """The cost a numba loop of math.exp would have (one exp per training point)."""
     acc = 0.0
