@@ -45,6 +45,7 @@ from numba import njit
 from kneesim.geometry.pose import validate_pose
 from kneesim.surrogate.kriging import pack_kriging, predict_record, record_scratch_size
 from kneesim.surrogate.model import FORWARD_OUTPUTS, LOAD_OUTPUTS, REFERENCE_OUTPUTS, SurrogateContactModel
+from kneesim.surrogate.model import _within_ratio as _model_within_ratio
 
 __all__ = ["PACK_MAGIC", "PACK_VERSION", "PackedSurrogate", "pack_surrogate", "surrogate_loads_packed"]
 
@@ -106,16 +107,8 @@ def _inside(x, box):
     return True
 
 
-@njit(cache=True)
-def _within_ratio(value, fy, lo, hi):
-    """Compiled twin of ``kneesim.surrogate.model._within_ratio`` (value if lo <= value / fy
-    <= hi, else fy times the nearer bound; fy > 0)."""
-    r = value / fy
-    if r < lo:
-        return fy * lo
-    if r > hi:
-        return fy * hi
-    return value
+# The load-ratio rule, compiled from the one Python function SurrogateContactModel.loads uses.
+_within_ratio = njit(cache=True)(_model_within_ratio)
 
 
 @njit(cache=True)

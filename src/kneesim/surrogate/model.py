@@ -217,7 +217,7 @@ class SurrogateContactModel:
 
 def _within_ratio(value: float, fy: float, lo: float, hi: float) -> float:
     """value if lo <= value / fy <= hi (then its bits unchanged), else fy times the nearer
-    bound (fy > 0). The packed evaluation has the compiled twin of this rule."""
+    bound (fy > 0). Plain arithmetic: the packed evaluation compiles this same function."""
     r = value / fy
     if r < lo:
         return fy * lo
