@@ -19,7 +19,9 @@ def add_parser(subparsers) -> None:
             "Run the whole study of the seed: an EF dynamic simulation of one cycle (the baseline), "
             "the surrogate build (Hammersley sampling, static analyses, reasonable-design-space "
             "screening, Kriging with cross-validation), the surrogate dynamic simulation, and the "
-            "comparison. Writes DIR/report.json, DIR/report.md and DIR/figure1.png. Re-running "
+            "comparison, with an EF check at the surrogate run's own states and its error estimate. Writes "
+            "DIR/report.json, DIR/report.md, DIR/figure1.png, DIR/ef_check.csv and DIR/error_estimate.png. "
+            "Re-running "
             "with the same settings reuses finished stages."
         ),
     )
@@ -32,6 +34,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--initial", type=int, default=None, help="initial static analyses (default 500)")
     p.add_argument("--margin", type=float, default=None, help="reasonable-design-space margin (default 0.15)")
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--method", choices=("refined", "seed"), default="refined",
+                   help="surrogate build: 'refined' (default: the study's pipeline, then infill rounds at the "
+                        "states the surrogate's own simulation visits, checked by EF there; docs/surrogate.md) "
+                        "or 'seed' (the study's pipeline exactly)")
+    p.add_argument("--refine-rounds", type=int, default=None,
+                   help="refined method: infill rounds at most (default 3)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (e.g. tcp://host:8786)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -49,6 +57,13 @@ def run(args) -> int:
         raise CliError(f"--profile: file not found: {args.profile}")
     build = {k: v for k, v in (("n_candidates", args.candidates), ("n_initial", args.initial),
                                ("margin", args.margin), ("seed", args.seed)) if v is not None}
+    if args.refine_rounds is not None and (args.refine_rounds < 0 or args.method == "seed"):
+        raise CliError(f"--refine-rounds {args.refine_rounds}: must be >= 0, and only with --method refined "
+                       "(the seed method has no refinement)")
+    if args.method == "seed":
+        build["refine"] = {"rounds": 0}
+    elif args.refine_rounds is not None:
+        build["refine"] = {"rounds": args.refine_rounds}
     settings = StudySettings(
         contact=contact_spec_from_args(args),
         profile_csv=str(args.profile.resolve()) if args.profile else None,

@@ -36,6 +36,37 @@ def _incomplete_note(report: dict) -> list[str]:
             f"The errors below cover t = {t0:g} to {t1:g} s only; no figure counts as met.", ""]
 
 
+def _ef_check_lines(report: dict) -> list[str]:
+    """The refinement rounds and the EF check at the surrogate's own states, as Markdown."""
+    lines = []
+    ref = report.get("refinement")
+    if ref:
+        lines += ["", "## Refinement (infill where the surrogate's simulation goes)", "",
+                  f"Stopped: {ref.get('stop')}; training points after: {report.get('n_training')}.", ""]
+        if ref.get("rounds"):
+            lines += ["| round | states checked | added | " + " | ".join(f"RMSE {n}" for n in _LOADS) + " |",
+                      "| --- | --- | --- | " + " | ".join("---" for _ in _LOADS) + " |"]
+            for r in ref["rounds"]:
+                lines.append(f"| {r['round']} | {r['n_states']} | {r.get('n_added', 0)} | "
+                             + " | ".join(_fmt(r["rmse"][n]) if r["rmse"][n] is not None else "-" for n in _LOADS) + " |")
+    check = report.get("ef_check_at_surrogate_states")
+    if check:
+        lines += ["", "## EF check at the surrogate simulation's own states", "",
+                  f"EF loads at each of the {check['n_states']} output states of the surrogate run vs the "
+                  f"surrogate's loads there, and how often the error lies within twice the surrogate's error "
+                  f"estimate (calibration: {check['sd_calibration']}). Drawn in error_estimate.png; rows in "
+                  "ef_check.csv.", "",
+                  "| load | RMSE | max error | within 2 sd |", "| --- | --- | --- | --- |"]
+        for n in _LOADS:
+            s = check["per_load"][n]
+            lines.append(f"| {n} | {_fmt(s['rmse'])} | {_fmt(s['max_abs'])} | {100 * s['within_2sd']:.0f} % |")
+        lines += ["", "![error estimate](error_estimate.png)"]
+    return lines
+
+
+_LOADS = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
+
+
 def render_markdown(report: dict) -> str:
     """The report as Markdown: errors, CPU time and sampling, each beside the study's value."""
     seed = report["seed_bounds"]
@@ -81,6 +112,7 @@ def render_markdown(report: dict) -> str:
     ]
     for key, value in report["sampling"].items():
         lines.append(f"| {key} | {SEED_SAMPLING.get(key, '-')} | {value} |")
+    lines += _ef_check_lines(report)
     if report.get("out_of_box_queries") is not None:
         lines += ["", f"Surrogate queries outside its training box during the simulation: "
                       f"{report['out_of_box_queries']} of {report.get('surrogate_queries', '?')}."]

@@ -19,6 +19,7 @@ from kneesim._output_dir import staged_output
 from kneesim.contact.spec import ContactSpec, ImplantSpec, build_contact_model
 from kneesim.study.bounds import SEED_BOUNDS, check_against_seed
 from kneesim.study.compare import compare
+from kneesim.study.error_estimate import surrogate_ef_check, write_ef_check
 from kneesim.study.figure import plot_figure1
 from kneesim.study.report import write_report_json, write_report_md
 from kneesim.versions import package_versions
@@ -183,7 +184,7 @@ def reproduce(
         with make_executor(workers, scheduler) as executor:
             surrogate, build_report = build_surrogate(
                 ef_result, settings.contact, model_dir, settings=build_settings,
-                executor=executor, progress=progress,
+                executor=executor, progress=progress, runs=[run],
             )
         _mark_done(model_dir, key, {"build_s": build_report.get("build_s")})
 
@@ -211,6 +212,7 @@ def reproduce(
     }
     speedup = cpu["ef_simulation"] / max(cpu["surrogate_simulation"], 1e-12) if complete else None
     period_s = float(run["profile"].period_s)
+    check = surrogate_ef_check(surrogate, ef_model, sur_result)
     peak = int(np.argmax(ef_result.applied[:, 0]))
     state = ef_model.evaluate(ef_result.pose[peak])
     figure = dict(
@@ -238,6 +240,9 @@ def reproduce(
                      ("n_candidates", "n_initial", "n_screened_kept", "n_accepted", "n_failed")},
         "chosen": build_report.get("chosen"),
         "seed_bounds": {**SEED_BOUNDS, "check": check_against_seed(errors, speedup, complete)},
+        "ef_check_at_surrogate_states": check["summary"],
+        "refinement": _refinement_summary(build_report.get("refinement")),
+        "n_training": build_report.get("n_training", build_report.get("n_accepted")),
         "out_of_box_queries": sur_summary.get("out_of_box_queries"),
         "surrogate_queries": sur_summary.get("surrogate_queries"),
         "peak_axial_load": {"time_s": float(ef_result.time_s[peak]),
@@ -251,9 +256,22 @@ def reproduce(
     # report.md reads the per-figure verdicts under seed_bounds; all three files appear at once
     with staged_output(out_dir) as stage:
         plot_figure1({"EF": ef_result, "surrogate": sur_result}, stage / "figure1.png", **figure)
+        write_ef_check(check, stage)
         write_report_json(report, stage)
         write_report_md({**report, "seed_bounds": report["seed_bounds"]["check"]}, stage)
     return report
+
+
+def _refinement_summary(refinement: dict | None) -> dict | None:
+    """The build's refinement record without its per-run notes' bulk: per round the EF check's
+    RMSE per load and the points added."""
+    if refinement is None:
+        return None
+    rounds = [{"round": r["round"], "n_states": r["n_states"], "n_added": r.get("n_added", 0),
+               "rmse": {n: v["rmse"] for n, v in r["check"].items()}, "runs": r["runs"]}
+              for r in refinement.get("rounds", [])]
+    return {"stop": refinement.get("stop"), "rounds": rounds, "n_training_after": refinement.get("n_training_after"),
+            "refine_s": refinement.get("refine_s"), "settings": refinement.get("settings")}
 
 
 def _implant_label(spec: ImplantSpec) -> str:

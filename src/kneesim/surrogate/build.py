@@ -45,6 +45,7 @@ import numpy as np
 
 from kneesim.dynamics.result import SimulationResult
 from kneesim.surrogate.design_space import DesignSpace
+from kneesim.surrogate.refine import RefineSettings, refine_surrogate
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES, StaticSettings, run_static_batch
 from kneesim.surrogate.store import STORE_NAME, StaticStore
 from kneesim.versions import package_versions
@@ -66,7 +67,8 @@ MAX_CANDIDATES = 100_000
 MAX_TRAINING_POINTS = 10_000
 # BuildSettings fields that change neither which static analyses run nor their start points.
 _NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
-                       "fit_initial_forward")
+                       "fit_initial_forward", "refine")
+METHODS = ("refined", "seed")
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,10 @@ class BuildSettings:
     load_ratio_pad: keep the surrogate's loads physical outside its training data (no load at
     ``Fy <= 0``; loads per unit Fy clipped to the training set's range widened by this fraction
     of it; :func:`kneesim.surrogate.model.load_ratio_box`); None: no such limits.
+    refine: :class:`kneesim.surrogate.refine.RefineSettings`: infill rounds at the states the
+    surrogate's own simulations of the baseline's runs visit, checked against EF there (when
+    ``build_surrogate`` is given those runs; ``rounds=0``: the study's pipeline alone,
+    :meth:`for_method` "seed").
     chunk_size: static analyses per executor task. workers: local processes when no executor is
     given (None = all cores); does not change the result.
     """
@@ -106,12 +112,15 @@ class BuildSettings:
     reference_load: bool = True
     load_ratio_pad: float | None = 0.1
     static: StaticSettings = field(default_factory=StaticSettings)
+    refine: RefineSettings = field(default_factory=RefineSettings)
     chunk_size: int = 4
     workers: int | None = None
 
     def __post_init__(self):
         if isinstance(self.static, dict):
             object.__setattr__(self, "static", StaticSettings(**self.static))
+        if isinstance(self.refine, dict):
+            object.__setattr__(self, "refine", RefineSettings(**self.refine))
         object.__setattr__(self, "trends", tuple(int(t) for t in self.trends))
         object.__setattr__(self, "correlations", tuple(str(c) for c in self.correlations))
         if not (1 <= self.n_initial <= self.n_candidates):
@@ -137,6 +146,17 @@ class BuildSettings:
         d = asdict(self)
         d["trends"], d["correlations"] = list(self.trends), list(self.correlations)
         return d
+
+    @classmethod
+    def for_method(cls, method: str, **fields_) -> "BuildSettings":
+        """Settings of a build method: "refined" (the default: the study's pipeline, then
+        infill rounds where the surrogate's simulations go) or "seed" (the study's pipeline
+        exactly, no refinement)."""
+        if method not in METHODS:
+            raise ValueError(f"unknown surrogate build method {method!r}; choose from {METHODS}")
+        if method == "seed":
+            fields_["refine"] = {**RefineSettings().to_dict(), **(fields_.get("refine") or {}), "rounds": 0}
+        return cls(**fields_)
 
     @classmethod
     def from_dict(cls, d: dict) -> "BuildSettings":
@@ -272,7 +292,7 @@ def _training(results: dict, idx) -> dict:
 
 
 def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildSettings(), executor=None,
-                    progress: bool = True):
+                    progress: bool = True, runs=None):
     """Build (or resume building) the surrogate of ``contact`` over the baseline's design space.
 
     baseline: :class:`kneesim.dynamics.result.SimulationResult` of an EF dynamic simulation, or a
@@ -282,7 +302,11 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     picklable contact model, or a picklable zero-argument factory.
     out_dir: the model directory; gets model.json, arrays.npz, build_report.json and the
     static-analysis store. executor: a concurrent.futures Executor (None: ``make_executor
-    (settings.workers)``). Returns (SurrogateContactModel, report dict).
+    (settings.workers)``). runs: keyword arguments of :func:`kneesim.dynamics.simulate.simulate`
+    (profile, restraint, solver settings) of the baseline simulation(s), one dict per run: the
+    refinement (``settings.refine``) simulates them with the surrogate and checks it against
+    the EF model at the states they visit; None: no refinement (the report says so).
+    Returns (SurrogateContactModel, report dict).
     """
     from kneesim.surrogate.executors import make_executor
 
@@ -293,7 +317,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
                              "a surrogate is built from complete EF runs")
     if executor is None:
         with make_executor(settings.workers) as ex:
-            return build_surrogate(baselines, contact, out_dir, settings, ex, progress)
+            return build_surrogate(baselines, contact, out_dir, settings, ex, progress, runs)
 
     from kneesim.surrogate.kriging import n_trend_terms
     from kneesim.surrogate.model import SurrogateContactModel, load_ratio_box, reduce_poses, save_surrogate
@@ -387,6 +411,15 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     model = SurrogateContactModel({n: models[n] for n in ("Fy", "Tx")},
                                   {n: models[n] for n in OUTPUT_NAMES}, meta, training, reference_load=reference,
                                   load_ratio_box=ratios)
+    refinement = {"stop": "not run: no baseline runs given to simulate", "rounds": []}
+    if runs and settings.refine.rounds > 0:
+        from kneesim.surrogate.executors import resolve_model
+
+        model, refinement = refine_surrogate(model, resolve_model(contact), list(runs), space, settings.refine,
+                                             out_dir, kw, runs_key=_runs_key(runs), progress=progress,
+                                             baselines=baselines, executor=executor)
+    elif settings.refine.rounds == 0:
+        refinement["stop"] = "not asked (rounds = 0: the study's pipeline)"
     save_surrogate(model, out_dir)
     failed = [r for r in all_done.values() if not r.ok]
     report = {
@@ -399,7 +432,8 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         "n_failed_kept": int(len(kept_idx) - len(ok_kept)),
         "n_accepted": len(accepted), "n_failed": len(failed),
         "failed_by_reason": _reasons(all_done),
-        "cv_table": cv_table, "chosen": chosen,
+        "cv_table": cv_table, "chosen": chosen, "refinement": refinement,
+        "n_training": int(len(model.training["poses"])),
         "build_s": time.perf_counter() - t0, "static_analyses_s": static_s,
         "mean_evaluations_per_analysis": float(np.mean([r.n_evaluations for r in all_done.values()])),
         "settings": settings.to_dict(), "design_space": space.to_dict(), "contact": source_desc,
@@ -409,6 +443,22 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     tmp.write_text(json.dumps(report, indent=1, allow_nan=True))
     os.replace(tmp, out_dir / REPORT_NAME)
     return model, report
+
+
+def _runs_key(runs) -> str:
+    """A stable text of the refinement runs' settings (the resume store's fingerprint)."""
+    def describe(v):
+        if isinstance(v, np.ndarray):
+            return hashlib.sha256(np.ascontiguousarray(v).tobytes()).hexdigest()
+        if is_dataclass(v) and not isinstance(v, type):
+            return {f.name: describe(getattr(v, f.name)) for f in fields(v)}
+        if isinstance(v, dict):
+            return {str(k): describe(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [describe(x) for x in v]
+        return v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)
+
+    return json.dumps([describe(dict(run)) for run in runs], sort_keys=True)
 
 
 def _reasons(results: dict) -> dict:

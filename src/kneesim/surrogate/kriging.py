@@ -529,6 +529,35 @@ class Kriging:
             out[start : start + chunk] = _trend_matrix(2.0 * uc - 1.0, self.exponents_) @ self.beta_ + r @ self.alpha_
         return out
 
+    def predict_sd(self, X) -> np.ndarray:
+        """Kriging standard deviation (m,) in output units at X (m, d) in input units: the
+        square root of the universal-Kriging mean squared error at the fitted parameters,
+        sigma2 [1 - r' R^-1 r + v' (F' R^-1 F)^-1 v], v = F' R^-1 r - f(x) (docs/kriging.md).
+        0 at a training point (up to the nugget); grows towards the process sd (and past it
+        through the trend term) away from the data, also outside the input box, where
+        ``predict`` continues linearly: it then says how far the query is from what the model
+        saw, not the error of that continuation."""
+        self._require_fitted()
+        X = _check_matrix("X", X, 2)
+        fac = self._factorisation()
+        u = self._scaled(X)
+        u_train = self._scaled(self.X_)
+        code = _CODE[self.correlation]
+        sigma2 = fac.sigma2 * self._y_std**2
+        out = np.empty(u.shape[0])
+        chunk = max(1, 2_000_000 // max(1, u_train.shape[0]))
+        with self._blas_limit():
+            for start in range(0, u.shape[0], chunk):
+                uc = u[start : start + chunk]
+                r = _correlation(code, uc, u_train, self.theta_)  # (m, n)
+                r_t = scipy.linalg.solve_triangular(fac.chol, r.T, lower=True, check_finite=False)  # L^-1 r
+                f = _trend_matrix(2.0 * uc - 1.0, self.exponents_)  # (m, p)
+                # F' R^-1 r = G' Q' r_t and F' R^-1 F = G' G, so v' (G'G)^-1 v = |Q' r_t - G^-T f|^2
+                w = fac.q.T @ r_t - scipy.linalg.solve_triangular(fac.g, f.T, trans=1, check_finite=False)
+                mse = 1.0 - np.einsum("nm,nm->m", r_t, r_t) + np.einsum("pm,pm->m", w, w)
+                out[start : start + chunk] = np.sqrt(np.maximum(mse, 0.0) * sigma2)
+        return out
+
     def predict_one(self, x) -> float:
         """Prediction (output units) at one point x (d,) in input units, by the compiled
         predictor (see KrigingStack)."""
@@ -550,6 +579,20 @@ class Kriging:
             lq = scipy.linalg.solve_triangular(fac.chol, fac.q, lower=True, trans=1, check_finite=False)
         p_diag = rinv_diag - np.einsum("ij,ij->i", lq, lq)
         return fac.alpha * self._y_std / p_diag
+
+    def loo_sd_scale(self) -> float:
+        """RMS of the leave-one-out residuals in units of their own Kriging sd (closed form:
+        residual e_i = alpha_i / P_ii, variance sigma2 / P_ii; Dubrule 1983), (-): 1 for a
+        calibrated sd, > 1 where ``predict_sd`` is over-confident. ``predict_sd`` times it is
+        the LOO-calibrated error estimate the surrogate reports (docs/kriging.md)."""
+        self._require_fitted()
+        fac = self._factorisation()
+        with self._blas_limit():
+            rinv_diag = np.diag(_cho_inverse(fac.chol))
+            lq = scipy.linalg.solve_triangular(fac.chol, fac.q, lower=True, trans=1, check_finite=False)
+        p_diag = rinv_diag - np.einsum("ij,ij->i", lq, lq)
+        z = fac.alpha / np.sqrt(np.maximum(p_diag, np.finfo(float).tiny) * fac.sigma2)
+        return float(np.sqrt(np.mean(z * z)))
 
     def _factorisation(self) -> _Factorisation:
         if getattr(self, "_fac", None) is None:

@@ -84,6 +84,7 @@ FORMAT = "kneesim.surrogate"
 FORMAT_VERSION = 4
 INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
 POSE_INPUTS = ("xt", "yt", "zt", "xr", "yr", "zr")
+LOAD_NAMES_6 = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")  # the columns of loads()
 MODEL_JSON, ARRAYS_NPZ = "model.json", "arrays.npz"
 _TRAIN_KEYS = ("indices", "inputs", "poses", "loads")
 
@@ -197,6 +198,39 @@ class SurrogateContactModel(ContactModel):
         self.query_count += 1
         self.out_of_box_count += not inside  # outside a box, or lifted off (module docstring)
         return out
+
+    def load_sd(self, poses, loads=None, calibrated: bool = True) -> np.ndarray:
+        """The error estimate (m, 6) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] of :meth:`loads` at
+        ``poses`` (m, 6) [mm, deg]: each load's Kriging standard deviation
+        (:meth:`kneesim.surrogate.kriging.Kriging.predict_sd`) - Fy, Tx from the forward models
+        at the reduced pose, Fx, Fz, Ty, Tz from the inverse models at (Fy, Tx, xt, zt, yr, zr)
+        with the predicted Fy, Tx - times the model's calibration factor ``sd_scale`` (per
+        load, from EF checks at its own trajectory when it was refined; 1 = the Kriging sd as
+        it is, see :attr:`sd_calibration`). ``loads``: the loads at ``poses`` if already known
+        (m, 6), else computed. ``calibrated=False``: the raw Kriging sd. Not used inside a
+        simulation (O(n^2) per query): for reports and checks."""
+        P = np.atleast_2d(np.asarray(poses, dtype=np.float64))
+        L = np.array([self.loads(p) for p in P]) if loads is None else np.atleast_2d(np.asarray(loads, float))
+        W = self.reduced_poses(P)
+        Z = np.column_stack([L[:, 1], L[:, 3], P[:, 0], P[:, 2], P[:, 4], P[:, 5]])
+        scale = self.sd_scale if calibrated else dict.fromkeys(LOAD_NAMES_6, 1.0)
+        sd = np.empty((len(P), 6))
+        for col, name in enumerate(LOAD_NAMES_6):
+            kriging = self.forward[name] if name in FORWARD_OUTPUTS else self.inverse[name]
+            sd[:, col] = scale[name] * kriging.predict_sd(W if name in FORWARD_OUTPUTS else Z)
+        return sd
+
+    @property
+    def sd_scale(self) -> dict:
+        """{load name: factor (-)} applied to the Kriging sd in :meth:`load_sd`."""
+        stored = self.meta.get("sd_scale") or {}
+        return {n: float(stored.get(n, 1.0)) for n in LOAD_NAMES_6}
+
+    @property
+    def sd_calibration(self) -> str:
+        """How :meth:`load_sd` is scaled: "ef-check" (factors fitted to EF checks at the
+        model's own trajectory when it was refined) or "none" (the raw Kriging sd)."""
+        return "ef-check" if self.meta.get("sd_scale") else "none"
 
     def predict_outputs(self, inputs) -> np.ndarray:
         """Inverse-model predictions (m, k) for sample inputs (m, 6) [Fy, Tx, xt, zt, yr, zr];

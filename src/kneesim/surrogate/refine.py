@@ -1,0 +1,341 @@
+"""Infill of a built surrogate where its own simulations go, checked against the EF model there.
+
+The study's surrogate is fitted once, on static analyses spread over the baseline's box. Where
+its simulation then runs is decided by the surrogate itself, and a small error in a nearly free
+direction (the medial-lateral one of a flat frontal profile) carries the motion to states the
+box sampling saw little of. Refinement closes that loop (issue 10; the "infill at the states the
+surrogate visits" of Eskinazi & Fregly 2015's domain sampling, on the EF model rather than FE):
+
+0. add states of the EF baseline run(s) to the training data (their loads are known);
+1. simulate each given run (load profile, restraint, solver: the baseline's) with the surrogate;
+2. evaluate the EF model at ``samples_per_run`` of the states each run visited - one direct
+   EF evaluation per state (pose in, six loads out: ~1 ms; no static analysis is needed, any
+   loaded pose is a valid training point for both the forward models, pose -> Fy, Tx, and the
+   inverse models, (Fy, Tx, xt, zt, yr, zr) -> Fx, Fz, Ty, Tz, yt, xr);
+3. compare EF and surrogate loads there (the *EF check*: RMSE and largest error per load, and
+   how many errors lie within 2 of the surrogate's error estimate, :meth:`SurrogateContactModel.
+   load_sd`); stop when every load's RMSE is below ``tolerance`` x the seed's RMSE bound;
+4. otherwise add those states to the training data and refit every model with the (trend,
+   correlation) cross-validation chose at the build (``refit="optimise"``, the default: length
+   scales by maximum likelihood again; ``"fixed"``: the physical length scales kept, one
+   factorisation per model - faster, but on a small build it did not converge: the length
+   scales of a box-filling design are too long for the dense tube), and go to 1.
+
+The error estimate's calibration factor per load (``sd_scale``, stored in the model) is the RMS
+of EF-check error / Kriging sd of the last check before the final refit: out-of-sample errors at
+the states that matter, not leave-one-out ones at the training points. The final check, at the
+states of the final model's own runs, is reported as the independent one (its states were not
+training points).
+
+Every round's EF evaluations are kept in ``OUT/refine_store.npz`` (written whole, then renamed)
+with the fingerprint of the build they belong to, so a killed refinement resumes at its round.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kneesim.contact.base import LayerPenetrationError
+from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
+
+__all__ = ["RefineSettings", "ef_check", "refine_surrogate"]
+
+LOAD_NAMES = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
+# The seed's RMSE bounds per load (study/bounds.py holds the whole table; the surrogate layer
+# may not import the study layer): 3 N, 110 N·mm.
+SEED_RMSE_BOUND = {"Fx": 3.0, "Fy": 3.0, "Fz": 3.0, "Tx": 110.0, "Ty": 110.0, "Tz": 110.0}
+STORE_NAME = "refine_store.npz"
+REFITS = ("fixed", "optimise")
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """rounds: infill rounds at most (0: no refinement, the study's pipeline). baseline_states:
+    states of each EF baseline run added to the training data first (evenly spread over its
+    rows; their EF loads are the baseline's own, no evaluation needed): the tube around the EF
+    trajectory, where the surrogate's simulation starts and, if it is right, stays. samples_per_run:
+    states of each surrogate run evaluated with EF per round (evenly spread over its rows).
+    tolerance: stop when every load's EF-check RMSE is below this fraction of the seed's RMSE
+    bound (3 N, 110 N·mm). min_axial_n: states whose EF axial load is below this (N) are not
+    added (lift-off, swing with almost no load: nothing to learn, and Fy <= 0 is no valid
+    inverse-model input). state_margin: states with an input (Fy, Tx, xt, zt, yr, zr) or output
+    (Fx, Fz, Ty, Tz, yt, xr) more than this fraction of its baseline range outside that range
+    are not added (a run that diverged: its far states would only stretch the models' boxes).
+    refit: "fixed" (length scales kept, in physical units) or "optimise"."""
+
+    rounds: int = 3
+    baseline_states: int = 100
+    samples_per_run: int = 100
+    tolerance: float = 0.5
+    min_axial_n: float = 5.0
+    state_margin: float = 0.5
+    refit: str = "optimise"
+
+    def __post_init__(self):
+        if int(self.rounds) != self.rounds or self.rounds < 0:
+            raise ValueError(f"RefineSettings: rounds must be an integer >= 0, got {self.rounds!r}")
+        if int(self.baseline_states) != self.baseline_states or self.baseline_states < 0:
+            raise ValueError(f"RefineSettings: baseline_states must be an integer >= 0, got {self.baseline_states!r}")
+        if int(self.samples_per_run) != self.samples_per_run or self.samples_per_run < 2:
+            raise ValueError(f"RefineSettings: samples_per_run must be an integer >= 2, got {self.samples_per_run!r}")
+        if not (np.isfinite(self.tolerance) and self.tolerance > 0):
+            raise ValueError(f"RefineSettings: tolerance must be > 0, got {self.tolerance!r}")
+        if self.refit not in REFITS:
+            raise ValueError(f"RefineSettings: refit must be one of {REFITS}, got {self.refit!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _rows(n_rows: int, k: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n_rows - 1, min(k, n_rows)).round().astype(int))
+
+
+def ef_check(surrogate, ef_model, poses) -> dict:
+    """EF loads vs the surrogate's at ``poses`` (m, 6) [mm, deg]: arrays ``ef`` and
+    ``surrogate`` (m, 6) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm], ``sd`` (m, 6) (the surrogate's
+    calibrated error estimate) and per-load statistics ``stats[name]`` (:func:`_check_stats`).
+    EF rows are NaN where the femur went through the layer (counted in the statistics as
+    ``n_through_layer``, not in the errors)."""
+    P = np.atleast_2d(np.asarray(poses, dtype=float))
+    ef = _ef_loads(ef_model, P)
+    sur = np.array([surrogate.loads(p) for p in P]).reshape(-1, 6)
+    check = {"poses": P, "ef": ef, "surrogate": sur, "sd": surrogate.load_sd(P, sur)}
+    return {**check, "stats": _check_stats(check)}
+
+
+def _ef_loads(ef_model, poses) -> np.ndarray:
+    """EF loads (m, 6) at poses (m, 6); NaN rows where the femur went through the layer (a
+    diverged surrogate run's far states: not training points)."""
+    out = np.full((len(poses), 6), np.nan)
+    for i, p in enumerate(poses):
+        try:
+            out[i] = ef_model.loads(p)
+        except LayerPenetrationError:
+            pass
+    return out
+
+
+def _simulate_runs(model, runs: list, progress: bool) -> tuple[list, list]:
+    """Surrogate runs (SimulationResult or None where it could not start) and their notes."""
+    from kneesim.dynamics.simulate import SimulationError, simulate
+
+    results, notes = [], []
+    for run in runs:
+        try:
+            r = simulate(model, progress=False, **run)
+        except SimulationError as exc:  # no static start: nothing visited to learn from
+            results.append(None)
+            notes.append(f"could not start: {exc}")
+            continue
+        results.append(r)
+        notes.append(r.status if r.status == "ok" else f"{r.status}: {r.message}")
+    return results, notes
+
+
+def _state_poses(results: list, k: int) -> np.ndarray:
+    parts = [r.pose[_rows(len(r.pose), k)] for r in results if r is not None and len(r.pose) >= 2]
+    return np.concatenate(parts) if parts else np.empty((0, 6))
+
+
+def _new_points(check: dict, settings: RefineSettings, space) -> dict:
+    """Training points {inputs, poses, loads, outputs} from the EF side of a check: loaded
+    states inside the design space widened by ``settings.state_margin``."""
+    P, L = check["poses"], check["ef"]
+    inputs = np.column_stack([L[:, 1], L[:, 3], P[:, 0], P[:, 2], P[:, 4], P[:, 5]])
+    outputs = _outputs(P, L)
+    keep = (L[:, 1] >= settings.min_axial_n) & np.isfinite(L).all(axis=1)
+    keep &= ~space.outside_margin(SAMPLE_NAMES, inputs, settings.state_margin)
+    keep &= ~space.outside_margin(OUTPUT_NAMES, outputs, settings.state_margin)
+    return {"inputs": inputs[keep], "poses": P[keep], "loads": L[keep], "outputs": outputs[keep]}
+
+
+def _append(training: dict, new: dict) -> dict:
+    """Training data with ``new`` points appended (indices continue after the largest)."""
+    start = int(np.max(training["indices"])) + 1 if len(training["indices"]) else 0
+    return {"indices": np.concatenate([training["indices"], start + np.arange(len(new["poses"]))]),
+            **{key: np.concatenate([training[key], new[key]]) for key in ("inputs", "poses", "loads", "outputs")}}
+
+
+def _outputs(poses, loads) -> np.ndarray:
+    """The inverse models' outputs (n, 6) in OUTPUT_NAMES order (Fx, Fz, Ty, Tz, yt, xr)."""
+    return np.column_stack([loads[:, 0], loads[:, 2], loads[:, 4], loads[:, 5], poses[:, 1], poses[:, 3]])
+
+
+def _fit_task(X, y, options: dict) -> dict:
+    """Worker task: one Kriging fit (``options``: every Kriging keyword); its to_dict()."""
+    from kneesim.surrogate.kriging import Kriging
+
+    return Kriging(**options).fit(X, y).to_dict()
+
+
+def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor) -> dict:
+    """{name: Kriging} refitted on ``jobs`` {name: (X, y, options)} with each ``old`` model's
+    trend and correlation (and, for refit "fixed", its physical length scales)."""
+    from kneesim.surrogate.kriging import Kriging
+
+    tasks = {}
+    for name, (X, y, options) in jobs.items():
+        o = {"trend": old[name].trend, "correlation": old[name].correlation, **kw, **options}
+        if settings.refit == "fixed":  # the same physical length scales in the new box
+            lower, upper = options["bounds"]
+            o["theta"] = old[name].theta_ * (old[name].upper_ - old[name].lower_) / (np.asarray(upper) - np.asarray(lower))
+        tasks[name] = (X, y, o)
+    if executor is None:
+        return {name: Kriging.from_dict(_fit_task(*t)) for name, t in tasks.items()}
+    futs = {name: executor.submit(_fit_task, *t) for name, t in tasks.items()}
+    return {name: Kriging.from_dict(f.result()) for name, f in futs.items()}  # submission order: deterministic
+
+
+def _refit(model, training: dict, space, settings: RefineSettings, kw: dict, extra_meta: dict, executor=None):
+    """The surrogate refitted on ``training`` with each model's (trend, correlation) kept."""
+    from kneesim.surrogate.build import _forward_jobs, _inverse_jobs
+    from kneesim.surrogate.model import SurrogateContactModel, load_ratio_box, reduce_poses
+
+    inv_jobs = {n: j for n, j in _inverse_jobs(training, space).items() if n in model.inverse}
+    inverse = _fit_all(inv_jobs, model.inverse, settings, kw, executor)
+    reduced = reduce_poses(training["poses"], inverse, model.reference_load)
+    forward = _fit_all(_forward_jobs(reduced, training["loads"], space), model.forward, settings, kw, executor)
+    ratios = None if model.load_ratio_box is None else load_ratio_box(
+        training["loads"], model.meta["build_settings"].get("load_ratio_pad") or 0.0)
+    meta = {**model.meta, **extra_meta}
+    return SurrogateContactModel(forward, inverse, meta, {k: training[k] for k in ("indices", "inputs", "poses", "loads")},
+                                 reference_load=model.reference_load, load_ratio_box=ratios)
+
+
+def _fingerprint(model, runs_key: str, settings: RefineSettings) -> str:
+    blob = json.dumps({"training": hashlib.sha256(np.ascontiguousarray(model.training["poses"]).tobytes()).hexdigest(),
+                       "runs": runs_key, "settings": settings.to_dict()}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _load_store(path: Path, fingerprint: str) -> list:
+    if not path.exists():
+        return []
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["fingerprint"]) != fingerprint:
+                return []
+            n = int(z["n_rounds"])
+            return [{"poses": z[f"poses{k}"], "ef": z[f"ef{k}"]} for k in range(n)]
+    except (OSError, KeyError, ValueError):
+        return []  # a cut-off or foreign file: redo the rounds (EF evaluations are cheap)
+
+
+def _save_store(path: Path, fingerprint: str, rounds: list) -> None:
+    arrays = {"fingerprint": np.array(fingerprint), "n_rounds": np.array(len(rounds))}
+    for k, r in enumerate(rounds):
+        arrays[f"poses{k}"], arrays[f"ef{k}"] = r["poses"], r["ef"]
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _calibration(checks: list) -> dict:
+    """sd_scale per load: RMS of error / raw Kriging sd over ``checks`` (the latest one: the
+    out-of-sample errors of the model just before the refit, at the states its run visited)."""
+    out = {}
+    for j, name in enumerate(LOAD_NAMES):
+        z = np.concatenate([(c["ef"][:, j] - c["surrogate"][:, j]) / np.maximum(c["sd_raw"][:, j], 1e-300)
+                            for c in checks])
+        z = z[np.isfinite(z)]
+        out[name] = float(np.sqrt(np.mean(z * z))) if z.size else 1.0
+    return out
+
+
+def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSettings, out_dir, kw: dict,
+                     runs_key: str = "", progress: bool = True, baselines=(), executor=None):
+    """Refine ``model`` (a :class:`kneesim.surrogate.model.SurrogateContactModel`) at the states of
+    its own simulations of ``runs`` (keyword arguments of :func:`kneesim.dynamics.simulate.simulate`,
+    e.g. the baseline's profile and restraint) against ``ef_model`` (module docstring).
+    space: the build's :class:`~kneesim.surrogate.design_space.DesignSpace`; kw: Kriging keywords
+    (n_starts, seed, nugget); runs_key: a string identifying ``runs`` for the resume store;
+    baselines: the EF baseline results (SimulationResult) whose states are added first;
+    executor: where the refits run (None: in this process).
+    Returns (refined model, report dict: per round the EF check's statistics, points added,
+    notes of each run)."""
+    from tqdm.auto import tqdm
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fingerprint = _fingerprint(model, runs_key, settings)
+    store = out_dir / STORE_NAME
+    done = _load_store(store, fingerprint)
+    training = {k: np.asarray(v) for k, v in model.training.items()}
+    training.setdefault("indices", np.arange(len(training["poses"])))
+    training["outputs"] = _outputs(training["poses"], training["loads"])
+    base_meta = {k: v for k, v in model.meta.items() if k != "sd_scale"}
+    model.meta = base_meta
+    rounds, checks, t0 = [], [], time.perf_counter()
+    n_base = 0
+    if settings.baseline_states and len(baselines):
+        P = np.concatenate([b.pose[_rows(len(b.pose), settings.baseline_states)] for b in baselines])
+        L = np.concatenate([b.loads[_rows(len(b.pose), settings.baseline_states)] for b in baselines])
+        training = _append(training, _new_points({"poses": P, "ef": L}, settings, space))
+        n_base = int(len(training["poses"]) - len(model.training["poses"]))
+        model = _refit(model, training, space, settings, kw, {}, executor)
+    bar = tqdm(total=settings.rounds, desc="refinement (surrogate runs, EF checks)", disable=not progress,
+               unit="round")
+    stop_reason = "rounds exhausted" if settings.rounds else "no refinement asked"
+    for k in range(settings.rounds + 1):
+        results, notes = _simulate_runs(model, runs, progress)
+        poses = _state_poses(results, settings.samples_per_run)
+        if k < len(done) and done[k]["poses"].shape == poses.shape and np.array_equal(done[k]["poses"], poses):
+            ef = done[k]["ef"]  # resumed: the same states as before
+        else:
+            ef = _ef_loads(ef_model, poses)
+            done = done[:k] + [{"poses": poses, "ef": ef}]
+            _save_store(store, fingerprint, done)
+        sur = np.array([model.loads(p) for p in poses]).reshape(-1, 6)
+        sd_raw = model.load_sd(poses, sur, calibrated=False) if len(poses) else np.empty((0, 6))
+        check = {"poses": poses, "ef": ef, "surrogate": sur, "sd_raw": sd_raw}
+        stats = _check_stats({**check, "sd": sd_raw * np.array([model.sd_scale[n] for n in LOAD_NAMES])})
+        entry = {"round": k, "runs": notes, "n_states": int(len(poses)), "check": stats}
+        rounds.append(entry)
+        met = bool(len(poses)) and all(stats[n]["rmse"] < settings.tolerance * SEED_RMSE_BOUND[n] for n in LOAD_NAMES) \
+            and all(r is not None and r.status == "ok" for r in results)
+        if met:
+            stop_reason = f"every load's EF-check RMSE below {settings.tolerance} x the seed bound"
+            break
+        if k == settings.rounds:
+            break
+        checks.append(check)
+        new = _new_points(check, settings, space)
+        entry["n_added"] = int(len(new["poses"]))
+        if not len(new["poses"]):
+            stop_reason = "no loaded state to add"
+            break
+        training = _append(training, new)
+        scale = _calibration(checks[-1:])
+        model = _refit(model, training, space, settings, kw, {"sd_scale": scale}, executor)
+        entry["sd_scale_after"] = scale
+        bar.update(1)
+    bar.close()
+    report = {"settings": settings.to_dict(), "rounds": rounds, "stop": stop_reason, "n_baseline_states_added": n_base,
+              "n_training_after": int(len(training["poses"])), "refine_s": time.perf_counter() - t0,
+              "sd_calibration": model.sd_calibration}
+    return model, report
+
+
+def _check_stats(check: dict) -> dict:
+    """Per load of an EF check {ef, surrogate, sd (m, 6)}: ``rmse``, ``max_abs`` (N or N·mm) of
+    EF - surrogate, ``within_2sd`` (fraction of |EF - surrogate| <= 2 sd) and ``z_rms`` (RMS of
+    error / sd: 1 for a calibrated estimate); None for an empty check."""
+    ok = np.isfinite(check["ef"]).all(axis=1)
+    err = check["ef"][ok] - check["surrogate"][ok]
+    stats = {}
+    for j, name in enumerate(LOAD_NAMES):
+        e, s = err[:, j], np.maximum(check["sd"][ok, j], 1e-300)
+        stats[name] = {"rmse": float(np.sqrt(np.mean(e * e))) if e.size else None,
+                       "max_abs": float(np.max(np.abs(e))) if e.size else None,
+                       "within_2sd": float(np.mean(np.abs(e) <= 2.0 * s)) if e.size else None,
+                       "z_rms": float(np.sqrt(np.mean((e / s) ** 2))) if e.size else None,
+                       "n_through_layer": int(np.count_nonzero(~ok))}
+    return stats
