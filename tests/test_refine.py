@@ -1,0 +1,131 @@
+"""The surrogate's error estimate (Kriging sd, calibration) and the refinement's pieces: closed
+forms, explicit leave-one-out, filters, refits that interpolate the added states, resume."""
+
+import numpy as np
+import pytest
+
+from kneesim.contact.analytic import TwoSphereFoundation
+from kneesim.surrogate.build import BuildSettings, build_surrogate
+from kneesim.surrogate.design_space import DesignSpace
+from kneesim.surrogate.executors import SerialExecutor
+from kneesim.surrogate.kriging import Kriging, _correlation, _trend_matrix, _CODE
+from kneesim.surrogate.refine import RefineSettings, _new_points, _refit, _append, _outputs, ef_check
+from kneesim.surrogate.synthetic import synthetic_baseline
+
+MODEL = TwoSphereFoundation()
+
+
+def _toy(n=40, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(0, 1, (n, 2))
+    return X, np.sin(3 * X[:, 0]) + X[:, 1] ** 2
+
+
+@pytest.mark.parametrize("trend,correlation", [(0, "gaussian"), (2, "matern52"), (1, "exponential")])
+def test_predict_sd_is_the_universal_kriging_mse(trend, correlation):
+    X, y = _toy()
+    k = Kriging(trend=trend, correlation=correlation, theta=[0.15, 0.2]).fit(X, y)
+    Xq = np.random.default_rng(1).uniform(-0.2, 1.2, (7, 2))  # also outside the box
+    u, uq = k._scaled(X), k._scaled(Xq)
+    code = _CODE[correlation]
+    R = _correlation(code, u, u, k.theta_) + k.nugget_used_ * np.eye(len(X))
+    r = _correlation(code, uq, u, k.theta_)
+    F, f = _trend_matrix(2 * u - 1, k.exponents_), _trend_matrix(2 * uq - 1, k.exponents_)
+    Ri = np.linalg.inv(R)
+    v = F.T @ Ri @ r.T - f.T
+    mse = 1 - np.einsum("mn,nk,mk->m", r, Ri, r) + np.einsum("pm,pq,qm->m", v, np.linalg.inv(F.T @ Ri @ F), v)
+    np.testing.assert_allclose(k.predict_sd(Xq), np.sqrt(mse * k.sigma2_), rtol=1e-8)
+    # ~0 at the data (the nugget's size), far larger between and beyond it
+    assert k.predict_sd(X).max() < 1e-3 * k.predict_sd(Xq).min()
+
+
+def test_loo_sd_scale_equals_explicit_leave_one_out():
+    X, y = _toy(30)
+    k = Kriging(trend=1, correlation="gaussian", theta=[0.3, 0.4]).fit(X, y)
+    z = []
+    for i in range(len(X)):
+        keep = np.arange(len(X)) != i
+        ki = Kriging(trend=1, correlation="gaussian", theta=[0.3, 0.4], bounds=(k.lower_, k.upper_)).fit(X[keep], y[keep])
+        # the LOO variance uses the full fit's process variance (Dubrule's closed form)
+        sd = ki.predict_sd(X[i:i + 1])[0] * np.sqrt(k.sigma2_ / ki.sigma2_)
+        z.append((y[i] - ki.predict(X[i:i + 1])[0]) / sd)
+    assert k.loo_sd_scale() == pytest.approx(np.sqrt(np.mean(np.square(z))), rel=1e-5)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    baseline = synthetic_baseline(MODEL)
+    out = tmp_path_factory.mktemp("refine")
+    settings = BuildSettings(n_candidates=400, n_initial=60, trends=(1, 2), correlations=("gaussian",))
+    model, report = build_surrogate(baseline, MODEL, out, settings, executor=SerialExecutor(), progress=False)
+    return baseline, model, report, DesignSpace.from_dict(report["design_space"])
+
+
+def test_a_build_without_runs_says_it_was_not_refined(built):
+    _, model, report, _ = built
+    assert report["refinement"]["stop"].startswith("not run")
+    assert report["n_training"] == report["n_accepted"] == len(model.training["poses"])
+    assert model.sd_calibration == "none"
+
+
+def test_new_points_keep_only_loaded_states_inside_the_widened_design_space(built):
+    baseline, model, _, space = built
+    P = baseline.pose[::10].copy()
+    L = baseline.loads[::10].copy()
+    P[0, 0] += 10 * (space.ranges["xt"][1] - space.ranges["xt"][0])  # far outside in xt
+    L[1, 1] = 1.0  # almost unloaded
+    L[2] = np.nan  # the femur went through the layer
+    new = _new_points({"poses": P, "ef": L}, RefineSettings(), space)
+    assert len(new["poses"]) == len(P) - 3
+    np.testing.assert_array_equal(new["poses"], P[3:])
+    np.testing.assert_array_equal(new["inputs"][:, :2], L[3:][:, [1, 3]])
+    np.testing.assert_array_equal(new["outputs"], _outputs(P[3:], L[3:]))
+
+
+@pytest.mark.parametrize("refit", ["fixed", "optimise"])
+def test_refit_interpolates_the_added_states_and_the_check_sees_it(built, refit):
+    baseline, model, _, space = built
+    rng = np.random.default_rng(3)
+    # states off the baseline (the synthetic one is static: shift xt, zt a little)
+    P = baseline.pose[5::20] + np.array([0.4, 0.0, 0.2, 0.0, 0.5, 0.0]) * rng.uniform(-1, 1, (len(baseline.pose[5::20]), 1))
+    L = np.array([MODEL.loads(p) for p in P])
+    before = ef_check(model, MODEL, P)
+    training = {k: np.asarray(v) for k, v in model.training.items()}
+    training["outputs"] = _outputs(training["poses"], training["loads"])
+    new = _new_points({"poses": P, "ef": L}, RefineSettings(state_margin=5.0), space)
+    assert len(new["poses"]) == len(P)
+    refined = _refit(model, _append(training, new), space, RefineSettings(refit=refit),
+                     {"n_starts": 1, "seed": 0, "nugget": 1e-10}, {"sd_scale": {"Fy": 2.0}})
+    assert len(refined.training["poses"]) == len(model.training["poses"]) + len(P)
+    after = ef_check(refined, MODEL, P)
+    # Kriging interpolates: at its new training states the surrogate now gives the EF loads
+    assert after["stats"]["Fy"]["rmse"] < 1e-3 * max(before["stats"]["Fy"]["rmse"], 1e-3) + 1e-4
+    assert after["stats"]["Tx"]["rmse"] < 1e-2
+    # the stored calibration scales the sd
+    assert refined.sd_scale["Fy"] == 2.0 and refined.sd_scale["Fx"] == 1.0 and refined.sd_calibration == "ef-check"
+    np.testing.assert_allclose(refined.load_sd(P), refined.load_sd(P, calibrated=False) * [1, 2, 1, 1, 1, 1])
+
+
+def test_ef_check_statistics_are_those_of_its_arrays(built):
+    baseline, model, _, _ = built
+    rng = np.random.default_rng(4)
+    P = baseline.pose[::7] + rng.normal(0, 0.01, (len(baseline.pose[::7]), 6))
+    c = ef_check(model, MODEL, P)
+    e = c["ef"] - c["surrogate"]
+    np.testing.assert_allclose(c["ef"], [MODEL.loads(p) for p in P])
+    for j, name in enumerate(("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")):
+        s = c["stats"][name]
+        assert s["rmse"] == pytest.approx(np.sqrt(np.mean(e[:, j] ** 2)))
+        assert s["max_abs"] == pytest.approx(np.max(np.abs(e[:, j])))
+        assert s["within_2sd"] == pytest.approx(np.mean(np.abs(e[:, j]) <= 2 * c["sd"][:, j]))
+
+
+def test_bad_refine_settings_are_refused():
+    for bad in ({"rounds": -1}, {"samples_per_run": 1}, {"tolerance": 0.0}, {"refit": "sometimes"},
+                {"baseline_states": 2.5}):
+        with pytest.raises(ValueError, match="RefineSettings"):
+            RefineSettings(**bad)
+    with pytest.raises(ValueError, match="method"):
+        BuildSettings.for_method("magic")
+    assert BuildSettings.for_method("seed").refine.rounds == 0
+    assert BuildSettings.for_method("refined").refine == RefineSettings()
