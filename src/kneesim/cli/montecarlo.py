@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from kneesim.cli.options import add_implant_arguments, contact_spec_from_args
@@ -24,7 +25,10 @@ def add_parser(subparsers) -> None:
             "baselines at the centre and extremes of the variation, then the surrogate build) and\n"
             "reused on a re-run. Writes DIR/samples.csv, trajectories.npz, summary.json (with\n"
             "first- and total-order sensitivity indices from SALib), envelopes.png and\n"
-            "sensitivity.png. An interrupted study continues from its finished chunks of samples."
+            "sensitivity.png. An interrupted study continues from its finished chunks of samples.\n"
+            "With --wear, each sample's Archard wear rate of one cycle on the unworn insert\n"
+            "(wear_rate_mm3_per_Mc, mm^3 per million cycles) is one more output: EF element pressures\n"
+            "at --wear-samples of the sample's poses, wear coefficient --wear-coefficient."
         ),
         epilog="variables for --vary NAME=LOW:HIGH (unit in brackets):\n" + help_table() + (
             "\n\nsampling: sobol (default) = SALib's Saltelli/Sobol' design, N rounded down to a multiple\n"
@@ -46,6 +50,14 @@ def add_parser(subparsers) -> None:
                    help="use this surrogate model folder (warns if the variation leaves its design space)")
     p.add_argument("--ef-check", type=int, default=0, metavar="K",
                    help="re-run K samples with EF and report each one's RMSE per degree of freedom")
+    p.add_argument("--wear", action="store_true",
+                   help="add each sample's wear rate, wear_rate_mm3_per_Mc [mm^3 per million cycles]: Archard wear "
+                        "of one cycle on the unworn insert from EF element pressures at the sample's poses")
+    p.add_argument("--wear-coefficient", type=float, default=None, metavar="K",
+                   help="with --wear: Archard wear coefficient K [mm^3/(N m)] (default 1e-7, docs/wear.md)")
+    p.add_argument("--wear-samples", type=int, default=None, metavar="N",
+                   help="with --wear: poses per cycle at which the EF pressures are evaluated (default 101: every "
+                        "second of the 201 samples per cycle)")
     add_implant_arguments(p)
     p.add_argument("--profile", type=Path, default=None,
                    help="load-profile CSV (default: built-in ISO 14243-1-like approximation)")
@@ -95,6 +107,12 @@ def run(args) -> int:
         raise CliError(f"--workers must be >= 1, got {args.workers}")
     if args.chunk_size is not None and args.chunk_size < 1:
         raise CliError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    if not args.wear and (args.wear_coefficient is not None or args.wear_samples is not None):
+        raise CliError("--wear-coefficient and --wear-samples need --wear")
+    if args.wear_coefficient is not None and not (math.isfinite(args.wear_coefficient) and args.wear_coefficient >= 0):
+        raise CliError(f"--wear-coefficient must be a finite number >= 0 mm^3/(N m), got {args.wear_coefficient}")
+    if args.wear_samples is not None and args.wear_samples < 2:
+        raise CliError(f"--wear-samples must be >= 2 (poses per cycle), got {args.wear_samples}")
     if args.profile is not None and not args.profile.is_file():
         raise CliError(f"--profile: file not found: {args.profile}")
     if args.surrogate is not None and not (args.surrogate / "model.json").is_file():
@@ -113,6 +131,11 @@ def run(args) -> int:
             load_profile_csv(args.profile)
         except ProfileError as exc:
             raise CliError(str(exc)) from None
+    wear = {"wear": args.wear}
+    if args.wear_coefficient is not None:
+        wear["wear_coefficient_mm3_per_Nm"] = args.wear_coefficient
+    if args.wear_samples is not None:
+        wear["wear_samples"] = args.wear_samples
     build = {k: v for k, v in (("n_candidates", args.candidates), ("n_initial", args.initial)) if v is not None}
     if "n_candidates" in build and "n_initial" not in build:
         build["n_initial"] = min(500, build["n_candidates"])
@@ -121,7 +144,7 @@ def run(args) -> int:
             variations=variations, n=args.n, seed=args.seed, sampling=args.sampling,
             contact=_contact(args, args.surrogate),
             profile_csv=str(args.profile.resolve()) if args.profile else None,
-            restraint=args.restraint, build=build, ef_check=args.ef_check)
+            restraint=args.restraint, build=build, ef_check=args.ef_check, **wear)
         summary = run_montecarlo(args.out, settings, model=args.surrogate, workers=args.workers,
                                  scheduler=args.scheduler, chunk_size=args.chunk_size, progress=not args.quiet)
     except (MonteCarloError, ValueError, ConnectionError) as exc:
@@ -133,6 +156,10 @@ def run(args) -> int:
         brief["ef_check_worst_rmse"] = {k: {"worst": v["worst"], "seed_bound": v["seed_bound"], "meets": v["meets"]}
                                         for k, v in bounds.items() if k != "all_met"}
         brief["ef_check_all_met"] = bounds["all_met"]
+    if summary.get("wear"):
+        w = summary["wear"]
+        brief["wear_rate_mm3_per_Mc"] = {k: w[k] for k in ("median", "p5", "p95")}
+        brief["wear_rate_mm3_per_Mc"]["nominal_ef"] = w["nominal_ef"]["wear_rate_mm3_per_Mc"]
     print(json.dumps(brief, indent=2))
     print(f"outputs: {args.out}/samples.csv, summary.json, trajectories.npz, envelopes.png, sensitivity.png")
     return 0

@@ -142,3 +142,10 @@ def cycle_wear(model, poses, k_mm3_per_Nm: float) -> CycleWear:
                 contact_depth[j, code] = (f[sel] @ depth[on[sel]]) / f[sel].sum()
     return CycleWear(depth_mm=depth, sliding_mm=slid, max_pressure_mpa=p_max, normal_force_n=force,
                      contact_paths_mm=paths, contact_depth_mm=contact_depth)
+
+
+def wear_rate_mm3_per_Mc(model, poses, k_mm3_per_Nm: float) -> float:
+    """Wear rate (mm^3 per million cycles) of one cycle of ``poses`` (m, 6) [mm, deg] on the EF
+    ``model``: :func:`cycle_wear`'s volume on the model's grid areas x 1e6 (as
+    :mod:`kneesim.study.wear` reports an update's rate)."""
+    return cycle_wear(model, poses, k_mm3_per_Nm).volume_mm3(model.grid.areas) * 1e6

@@ -17,7 +17,12 @@
    process, cached), then runs its chunk; each finished chunk is written to ``chunks/`` at once
    (temporary file, then rename), so an interrupted study continues from the finished chunks.
    A sample that fails (no static start, divergence) is recorded with its reason.
-5. ``ef_check`` samples re-run with EF and compared with the surrogate's (RMSE per column).
+   With ``settings.wear``, each successful sample's wear rate is computed there too: the
+   Archard wear of one cycle on the unworn insert (:func:`kneesim.study.archard.cycle_wear`, the
+   wear study's), the EF model of ``settings.contact`` (built once per process) evaluated at
+   ``wear_samples`` of the sample's poses relative to the insert (what the contact model saw).
+5. ``ef_check`` samples re-run with EF and compared with the surrogate's (RMSE per column; and
+   the wear rate of the EF run's motion beside the sample's, with ``wear``).
 6. The outputs, each written complete or not at all: samples.csv, trajectories.npz,
    summary.json, envelopes.png, sensitivity.png (docs/montecarlo.md).
 """
@@ -37,8 +42,10 @@ from pathlib import Path
 import numpy as np
 
 from kneesim.contact.spec import ContactSpec
+from kneesim.study.archard import DEFAULT_WEAR_COEFFICIENT_MM3_PER_NM, WEAR_COEFFICIENT_SOURCE, wear_rate_mm3_per_Mc
 from kneesim.study.cycle_summary import OUTPUT_NAMES, TABLE_COLUMNS, summarize, trajectory_table
 from kneesim.study.sampling import SAMPLINGS, baseline_plan, n_simulations, sample
+from kneesim.geometry.pose import POSE_COLUMNS
 from kneesim.study.variables import VARIABLES, check_variations, mounts_insert, sample_setup
 
 FORMAT = "kneesim.montecarlo"
@@ -51,6 +58,10 @@ SIMULATION_KEYS = ("rtol", "samples_per_cycle", "solver", "max_step_s", "jac_the
 # width, or by the seed's maximum-error bound of the channel's unit if larger, before the study
 # warns: a surrogate simulation strays from its EF baseline by up to its own error
 DESIGN_SPACE_TOLERANCE = 0.02
+WEAR_OUTPUT = "wear_rate_mm3_per_Mc"
+# poses per cycle at which a sample's wear is evaluated: every second of the default 201 samples;
+# the rate is converged to ~0.1 % there on the built-in implant (docs/montecarlo.md)
+DEFAULT_WEAR_SAMPLES = 101
 
 
 class MonteCarloError(RuntimeError):
@@ -65,11 +76,14 @@ class MonteCarloSettings:
     variations: :class:`kneesim.study.variables.Variation` s. n: samples requested (``sobol``
     rounds down to a multiple of D + 2). seed: of the design. sampling: ``sobol`` | ``lhs`` |
     ``random``. contact: the EF model (a ContactSpec; or a picklable contact model, for tests)
-    of the baselines, the nominal curve and the EF check. profile_csv: a load-profile CSV or None
-    (the built-in ISO 14243-1-like approximation). restraint: preset name. simulation: keywords
-    of :func:`kneesim.dynamics.simulate.simulate` (``SIMULATION_KEYS``). build: fields of
-    :class:`kneesim.surrogate.build.BuildSettings` for a surrogate built here. ef_check: samples
-    re-run with EF.
+    of the baselines, the nominal curve, the EF check and the wear. profile_csv: a load-profile
+    CSV or None (the built-in ISO 14243-1-like approximation). restraint: preset name.
+    simulation: keywords of :func:`kneesim.dynamics.simulate.simulate` (``SIMULATION_KEYS``).
+    build: fields of :class:`kneesim.surrogate.build.BuildSettings` for a surrogate built here.
+    ef_check: samples re-run with EF. wear: add each sample's wear rate (``WEAR_OUTPUT``, mm^3
+    per million cycles; ``contact`` must then be an EF model). wear_samples: poses per cycle at
+    which it is evaluated (>= 2; all of the cycle's if it has fewer). wear_coefficient_mm3_per_Nm:
+    Archard k (mm^3/(N m)).
     """
 
     variations: tuple
@@ -82,6 +96,9 @@ class MonteCarloSettings:
     simulation: dict = field(default_factory=dict)
     build: dict = field(default_factory=dict)
     ef_check: int = 0
+    wear: bool = False
+    wear_samples: int = DEFAULT_WEAR_SAMPLES
+    wear_coefficient_mm3_per_Nm: float = DEFAULT_WEAR_COEFFICIENT_MM3_PER_NM
 
     def __post_init__(self):
         try:
@@ -94,6 +111,13 @@ class MonteCarloSettings:
             raise MonteCarloError(f"n must be an integer >= 1, got {self.n!r}")
         if not (isinstance(self.ef_check, int) and self.ef_check >= 0):
             raise MonteCarloError(f"ef_check must be an integer >= 0, got {self.ef_check!r}")
+        if not isinstance(self.wear, bool):
+            raise MonteCarloError(f"wear must be True or False, got {self.wear!r}")
+        if not (isinstance(self.wear_samples, int) and self.wear_samples >= 2):
+            raise MonteCarloError(f"wear_samples must be an integer >= 2 (poses per cycle), got {self.wear_samples!r}")
+        k = self.wear_coefficient_mm3_per_Nm
+        if not (isinstance(k, (int, float)) and math.isfinite(k) and k >= 0):
+            raise MonteCarloError(f"wear coefficient must be a finite number >= 0 mm^3/(N m), got {k!r}")
         unknown = sorted(set(self.simulation) - set(SIMULATION_KEYS))
         if unknown:
             raise MonteCarloError(f"simulation settings {unknown} not supported; use {', '.join(SIMULATION_KEYS)}")
@@ -109,7 +133,13 @@ class MonteCarloSettings:
                 "sampling": self.sampling, "contact": describe_source(self.contact),
                 "profile_csv": self.profile_csv, "profile_sha256": _file_sha(self.profile_csv),
                 "restraint": self.restraint, "simulation": dict(self.simulation), "build": dict(self.build),
-                "ef_check": self.ef_check}
+                "ef_check": self.ef_check, "wear": self.wear, "wear_samples": self.wear_samples,
+                "wear_coefficient_mm3_per_Nm": self.wear_coefficient_mm3_per_Nm}
+
+    def wear_key(self) -> dict | None:
+        """What defines the wear outputs (None without wear): part of the study's fingerprint."""
+        return ({"samples": self.wear_samples, "k_mm3_per_Nm": float(self.wear_coefficient_mm3_per_Nm)}
+                if self.wear else None)
 
 
 def _file_sha(path) -> str | None:
@@ -165,6 +195,50 @@ def _model(recipe):
     return resolve_model(recipe[1]), None
 
 
+def _mounting_of(names, values):
+    """The :class:`kneesim.dynamics.mounting.InsertMounting` of a sample's inputs."""
+    from kneesim.dynamics.mounting import InsertMounting
+
+    return InsertMounting(**{n: float(v) for n, v in zip(names, values) if VARIABLES[n].target == "mounting"})
+
+
+def contact_poses(pose, names, values, mounted: bool) -> np.ndarray:
+    """A sample's poses (n, 6) [mm, deg] as its contact model saw them: relative to the insert
+    (``pose`` is relative to the carriage; the same when the study mounts nothing)."""
+    if not mounted:
+        return np.asarray(pose, dtype=float)
+    from kneesim.dynamics.mounting import insert_frame
+
+    pose = np.asarray(pose, dtype=float)
+    return insert_frame(pose, np.zeros_like(pose), _mounting_of(names, values))[0]
+
+
+def wear_poses(poses, n_samples: int) -> np.ndarray:
+    """``n_samples`` of a cycle's poses (m, 6), evenly spaced in index (rounded to the nearest
+    sample; the first and the last included): every second of 201 for 101; all if m <= n."""
+    poses = np.asarray(poses, dtype=float)
+    idx = np.unique(np.round(np.linspace(0, len(poses) - 1, min(int(n_samples), len(poses)))).astype(int))
+    return poses[idx]
+
+
+def sample_wear_rate(model, poses, wear: dict) -> float:
+    """Wear rate (mm^3 per million cycles) of one cycle of contact ``poses`` (m, 6) on the EF
+    ``model``, at ``wear["samples"]`` of them, with ``wear["k_mm3_per_Nm"]``."""
+    return wear_rate_mm3_per_Mc(model, wear_poses(poses, wear["samples"]), wear["k_mm3_per_Nm"])
+
+
+def _wear_model(source):
+    """The EF model of a study's ``contact`` (a ContactSpec: built once per process)."""
+    from kneesim.contact.ef import EFContactModel
+    from kneesim.surrogate.executors import resolve_model
+
+    model = resolve_model(source)
+    if not isinstance(model, EFContactModel):
+        raise MonteCarloError(f"--wear needs an EF contact model for the element pressures; the study's contact "
+                              f"model is a {type(model).__name__}")
+    return model
+
+
 def _run_sample(model, guess, base, names, values, mounted: bool, sim: dict):
     """One simulation: (status, reason, SimulationResult or None, cpu s). Failures are returned,
     never raised: a study goes on past a sample that cannot run."""
@@ -193,7 +267,11 @@ def _simulate_chunk(task: dict) -> dict:
     k = len(X)
     out = {"indices": np.asarray(task["indices"], dtype=np.int64), "status": [], "reason": [],
            "tables": np.full((k, n_t, len(TABLE_COLUMNS)), np.nan), "outputs": np.full((k, len(OUTPUT_NAMES)), np.nan),
-           "cpu_s": np.zeros(k), "sim_cpu_s": np.full(k, np.nan), "queries": np.zeros(k), "out_of_box": np.zeros(k)}
+           "cpu_s": np.zeros(k), "sim_cpu_s": np.full(k, np.nan), "queries": np.zeros(k), "out_of_box": np.zeros(k),
+           "wear_mm3_per_Mc": np.full(k, np.nan), "wear_cpu_s": np.zeros(k)}
+    wear = task.get("wear")
+    wear_model = _wear_model(task["contact"]) if wear else None
+    pose_idx = [TABLE_COLUMNS.index(c) for c in POSE_COLUMNS]
     for j, values in enumerate(X):
         status, reason, result, cpu = _run_sample(model, guess, base, task["names"], values, task["mounted"], task["sim"])
         out["status"].append(status)
@@ -208,6 +286,11 @@ def _simulate_chunk(task: dict) -> dict:
         out["out_of_box"][j] = result.settings.get("surrogate_out_of_box") or 0
         if status == "ok":
             out["outputs"][j] = summarize(table)
+            if wear:
+                c0 = time.process_time()
+                poses = contact_poses(table[:, pose_idx], task["names"], values, task["mounted"])
+                out["wear_mm3_per_Mc"][j] = sample_wear_rate(wear_model, poses, wear)
+                out["wear_cpu_s"][j] = time.process_time() - c0
     return out
 
 
@@ -276,7 +359,8 @@ class _Study:
         self.names = settings.names
         self.mounted = mounts_insert(self.names)
         self.base_task = {"profile_csv": settings.profile_csv, "restraint": settings.restraint,
-                          "names": self.names, "mounted": self.mounted, "sim": dict(settings.simulation)}
+                          "names": self.names, "mounted": self.mounted, "sim": dict(settings.simulation),
+                          "contact": settings.contact, "wear": settings.wear_key()}
         d = settings.to_dict()
         self.base_key = {k: d[k] for k in ("contact", "profile_sha256", "restraint", "simulation")}
         self.base_key["mounted"] = self.mounted
@@ -376,10 +460,9 @@ class _Study:
             return result
         import dataclasses
 
-        from kneesim.dynamics.mounting import InsertMounting, insert_frame
+        from kneesim.dynamics.mounting import insert_frame
 
-        mounting = InsertMounting(**{n: v for n, v in values.items() if VARIABLES[n].target == "mounting"})
-        pose, loads = insert_frame(result.pose, result.loads, mounting)
+        pose, loads = insert_frame(result.pose, result.loads, _mounting_of(list(values), list(values.values())))
         return dataclasses.replace(result, pose=pose, loads=loads)
 
     # ---- simulations in chunks
@@ -581,9 +664,10 @@ def _design_space_message(check: dict) -> str:
     return "; ".join(parts)
 
 
-def _ef_check(study: _Study, X, status, tables) -> list:
+def _ef_check(study: _Study, X, status, tables, wear_model=None, wear_rates=None) -> list:
     """EF re-runs of ``settings.ef_check`` successful samples (evenly spread over them): RMSE and
-    maximum error per trajectory column of the model's run against EF's."""
+    maximum error per trajectory column of the model's run against EF's; with ``wear_model``,
+    the wear rate of the EF run's motion beside the sample's (``wear_rates``)."""
     from kneesim.study.compare import compare
 
     ok = np.flatnonzero(np.asarray(status) == "ok")
@@ -599,8 +683,33 @@ def _ef_check(study: _Study, X, status, tables) -> list:
             out.append({"index": int(i), "status": st, "reason": reason, "rmse": None, "mae": None})
             continue
         err = compare(ef, _result_of_table(tables[i]))
-        out.append({"index": int(i), "status": "ok", "rmse": err["rmse"], "mae": err["mae"]})
+        entry = {"index": int(i), "status": "ok", "rmse": err["rmse"], "mae": err["mae"]}
+        if wear_model is not None:
+            rate_ef = sample_wear_rate(wear_model, contact_poses(ef.pose, study.names, X[i], study.mounted),
+                                       study.s.wear_key())
+            rate = float(wear_rates[i])
+            entry[WEAR_OUTPUT] = {"ef": rate_ef, "model": rate, "relative_difference": (rate - rate_ef) / rate_ef
+                                  if rate_ef > 0 else None}
+        out.append(entry)
     return out
+
+
+def _wear_summary(s: MonteCarloSettings, rates, ok, nominal, nominal_rate, cpu) -> dict:
+    """summary.json's ``wear``: settings, the distribution of the successful samples' rates and
+    the rate of the nominal EF run (the motion at the centre of the variation)."""
+    r = np.asarray(rates)[np.asarray(ok) & np.isfinite(rates)]
+    q = np.percentile(r, [5, 50, 95]).tolist() if r.size else [None] * 3
+    return {"output": WEAR_OUTPUT, "unit": "mm^3 per million cycles",
+            "method": "Archard wear of one cycle on the unworn insert (kneesim.study.archard.cycle_wear) x 1e6, "
+                      "EF element pressures at the sample's poses relative to the insert",
+            "wear_coefficient_mm3_per_Nm": s.wear_coefficient_mm3_per_Nm,
+            "wear_coefficient_source": (WEAR_COEFFICIENT_SOURCE if s.wear_coefficient_mm3_per_Nm ==
+                                        DEFAULT_WEAR_COEFFICIENT_MM3_PER_NM else "given"),
+            "wear_samples": s.wear_samples, "n": int(r.size),
+            "min": float(r.min()) if r.size else None, "p5": q[0], "median": q[1], "p95": q[2],
+            "max": float(r.max()) if r.size else None,
+            "nominal_ef": {"values": nominal, WEAR_OUTPUT: nominal_rate},
+            "cpu_s_per_simulation": float(np.mean(np.asarray(cpu)[np.asarray(ok)])) if np.any(ok) else None}
 
 
 def ef_check_bounds(entries: list) -> dict:
@@ -661,6 +770,8 @@ def run_montecarlo(out_dir, settings: MonteCarloSettings, model=None, workers: i
              progress)
     n_t = int(s.simulation.get("samples_per_cycle", 201))
     chunk = chunk_size or _default_chunk(m)
+    # before anything is built: a wear study needs the EF model's element pressures
+    wear_model = _wear_model(s.contact) if s.wear else None
     # pool slots: local processes start on demand, and each is warmed before the timed phase; a
     # Dask cluster's size is not known here (one warm-up task, every chunk submitted at once)
     slots = 1 if scheduler else ((os.cpu_count() or 1) if workers is None else max(1, int(workers)))
@@ -688,7 +799,9 @@ def run_montecarlo(out_dir, settings: MonteCarloSettings, model=None, workers: i
         identity = recipe[2] if recipe[0] == "surrogate" else describe_source(recipe[1])
         model_info["identity"] = identity
         fingerprint = _hash({**study.base_key, "variations": [v.to_dict() for v in s.variations], "n": s.n,
-                             "seed": s.seed, "sampling": s.sampling, "model": identity})
+                             "seed": s.seed, "sampling": s.sampling, "model": identity,
+                             # only with wear: studies without it keep the fingerprint they had
+                             **({"wear": s.wear_key()} if s.wear else {})})
         _claim(out, fingerprint, s)
         # 2. the design space the model covers
         ds_check = None
@@ -721,22 +834,33 @@ def run_montecarlo(out_dir, settings: MonteCarloSettings, model=None, workers: i
         sim_cpu = np.concatenate([p["sim_cpu_s"] for p in parts])
         queries = np.concatenate([p["queries"] for p in parts])
         oob = np.concatenate([p["out_of_box"] for p in parts])
+        wear_rates = np.concatenate([p["wear_mm3_per_Mc"] for p in parts]) if s.wear else None
         # 5. EF check
         t0 = time.perf_counter()
-        ef_entries = _ef_check(study, X, status, tables)
+        ef_entries = _ef_check(study, X, status, tables, wear_model, wear_rates)
         study.timings["ef_check_s"] = time.perf_counter() - t0
     ok = status == "ok"
+    output_names = OUTPUT_NAMES + ((WEAR_OUTPUT,) if s.wear else ())
+    if s.wear:
+        outputs = np.column_stack([outputs, wear_rates])
+        nominal_rate = None
+        if nominal[0] == "ok":
+            nominal_rate = sample_wear_rate(wear_model, contact_poses(nominal[2].pose, study.names,
+                                                                      [centre[n] for n in study.names], study.mounted),
+                                            s.wear_key())
+        wear_info = _wear_summary(s, wear_rates, ok, centre, nominal_rate,
+                                  np.concatenate([p["wear_cpu_s"] for p in parts]))
     # 6. outputs
     from kneesim.study.sensitivity import sensitivity_indices
 
     _log("sensitivity indices (SALib) and figures", progress)
-    sens = sensitivity_indices(s.variations, s.sampling, X, {n: outputs[:, j] for j, n in enumerate(OUTPUT_NAMES)},
+    sens = sensitivity_indices(s.variations, s.sampling, X, {n: outputs[:, j] for j, n in enumerate(output_names)},
                                ok, seed=s.seed)
     columns = [_column_of(n) for n in study.names]
     period = float(_base_setup(s.profile_csv, s.restraint)[0].period_s)
     files = {}
     files["samples.csv"] = _atomic(out / "samples.csv", lambda p: _write_samples_csv(
-        p, columns, X, status, reason, cpu, queries, oob, outputs))
+        p, columns, X, status, reason, cpu, queries, oob, outputs, output_names))
     files["trajectories.npz"] = _atomic(out / "trajectories.npz", lambda p: _write_trajectories(
         p, TABLE_COLUMNS, tables, columns, X, status, s))
     from kneesim.study.montecarlo_plots import CURVES, plot_envelopes, plot_sensitivity
@@ -780,8 +904,9 @@ def run_montecarlo(out_dir, settings: MonteCarloSettings, model=None, workers: i
         "nominal_ef": {"status": nominal[0], "message": nominal[1], "values": centre},
         "ef_check": ef_entries,
         "ef_check_bounds": ef_check_bounds(ef_entries) if ef_entries else None,
+        "wear": wear_info if s.wear else None,
         "sensitivity": sens,
-        "outputs": list(OUTPUT_NAMES),
+        "outputs": list(output_names),
         "input_columns": dict(zip(study.names, columns)),
         "settings": s.to_dict(),
         "versions": _versions(),
@@ -809,13 +934,13 @@ def _claim(out: Path, fingerprint: str, settings: MonteCarloSettings) -> None:
          "settings": settings.to_dict()}, indent=1, default=str)))
 
 
-def _write_samples_csv(path, columns, X, status, reason, cpu, queries, oob, outputs) -> None:
+def _write_samples_csv(path, columns, X, status, reason, cpu, queries, oob, outputs, output_names) -> None:
     import csv
 
     with open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["index", *columns, "status", "reason", "cpu_s", "contact_queries", "out_of_box_queries",
-                    *OUTPUT_NAMES])
+                    *output_names])
         for i in range(len(X)):
             w.writerow([i, *(f"{v:.12g}" for v in X[i]), status[i], " ".join(str(reason[i]).split()),
                         f"{cpu[i]:.6g}", int(queries[i]), int(oob[i]),
