@@ -11,8 +11,8 @@ One job: reduce a trajectory table (the columns of trajectory.csv,
   mm), ``ie_range_deg``: range of its IE rotation (``psi``, deg) - what the simulator measures.
 
 The applied inputs (axial force, AP force, IE torque) and time are not summarised: they are the
-inputs, not results. (A wear rate per sample, ``kneesim montecarlo --wear``, belongs beside these
-once the wear model of issue 13 exists: it needs the EF pressure field, or its surrogate.)
+inputs, not results. The wear rate per sample (``kneesim montecarlo --wear``) is not computed
+here: it needs the EF model's pressures, not only the table (``kneesim.study.montecarlo``).
 """
 
 from __future__ import annotations

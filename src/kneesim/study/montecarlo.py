@@ -60,7 +60,8 @@ SIMULATION_KEYS = ("rtol", "samples_per_cycle", "solver", "max_step_s", "jac_the
 DESIGN_SPACE_TOLERANCE = 0.02
 WEAR_OUTPUT = "wear_rate_mm3_per_Mc"
 # poses per cycle at which a sample's wear is evaluated: every second of the default 201 samples;
-# the rate is converged to ~0.1 % there on the built-in implant (docs/montecarlo.md)
+# on the built-in implant the rate is 0.5 % below that of 401 poses there, 0.05 % with 201
+# (docs/montecarlo.md)
 DEFAULT_WEAR_SAMPLES = 101
 
 
