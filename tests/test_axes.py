@@ -121,7 +121,7 @@ def test_flexion_axis_given_by_the_user(coarse, tmp_path):
     assert imp.provenance["flexion_axis"]["source"] == "given"
 
 
-@pytest.mark.parametrize("name", ["cr", "ultracongruent", "flat"])
+@pytest.mark.parametrize("name", ["cr", "ultracongruent", "flat", "medial-pivot"])
 def test_seating_under_load_on_any_design(name, tmp_path):
     """Femur displaced in its file; seated: both compartments loaded, no net AP/ML force, and the
     femoral origin back on the design's flexion axis over the dish bottoms."""
@@ -133,7 +133,8 @@ def test_seating_under_load_on_any_design(name, tmp_path):
     rest = seated.provenance["seating_under_load"]
     fy = rest["compartment_Fy_N"]
     assert min(fy.values()) == pytest.approx(rest["seat_load_n"], rel=1e-3)
-    assert max(fy.values()) < 2.0 * rest["seat_load_n"]  # symmetric designs: balanced
+    if name != "medial-pivot":
+        assert max(fy.values()) < 2.0 * rest["seat_load_n"]  # symmetric designs: balanced
     loads = build_contact_model(spec).loads(np.zeros(6))
     assert abs(loads[0]) < 0.01 * loads[1] and abs(loads[2]) < 0.01 * loads[1]  # no net AP/ML force
     # the design's own seated frame is recovered (its insert frame = femoral frame at the rest)

@@ -423,3 +423,22 @@ def test_flat_grid():
     assert (g.centers[:, 1] == 1.5).all()
     assert g.centers[g.compartment == MEDIAL, 2].max() < -3.0 < g.centers[g.compartment == LATERAL, 2].min()
     np.testing.assert_allclose(g.centers[:, [0, 2]].mean(0), [2.0, -3.0])
+
+
+def test_medial_pivot_variant_has_a_conforming_medial_and_a_flat_lateral_dish():
+    from kneesim.geometry.parametric import insert_height_mm, insert_mesh, variant
+
+    p = variant("medial-pivot", insert_spacing_mm=1.0)
+    x0 = p.lowest_point_mm[0]
+    zc = 0.5 * p.condyle_spacing_mm
+    rise = {side: insert_height_mm(p, x0 + 20.0, side * zc) - insert_height_mm(p, x0, side * zc) for side in (-1, 1)}
+    # closed forms of the two sagittal circles (medial z < 0)
+    assert rise[-1] == pytest.approx(40.0 - np.sqrt(40.0**2 - 400.0), abs=1e-9)
+    assert rise[1] == pytest.approx(120.0 - np.sqrt(120.0**2 - 400.0), abs=1e-9)
+    mesh = insert_mesh(p)
+    assert mesh.is_winding_consistent and mesh.face_normals[:, 1].min() > 0.0  # one sheet facing +y
+    np.testing.assert_allclose(mesh.vertices[:, 1], insert_height_mm(p, mesh.vertices[:, 0], mesh.vertices[:, 2]))
+    # the blend across the central region is continuous: no step between neighbouring columns
+    z = np.unique(np.round(mesh.vertices[:, 2], 9))
+    h = insert_height_mm(p, x0 + 20.0, z)
+    assert np.max(np.abs(np.diff(h))) < 1.0

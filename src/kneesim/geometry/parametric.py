@@ -20,7 +20,9 @@ the mid-plane (the raised central region). ``(x_low, y_low)`` is the femur's low
 lowest femoral points touch the lowest dish points at pose zero (zero load; load for yt < 0).
 
 Exact left-right symmetry: the medial half of each mesh is generated and mirrored (z -> -z, face
-winding reversed) to make the lateral half. Meshes are generated here by hand (not by a trimesh
+winding reversed) to make the lateral half - except for an insert whose lateral dish has its own
+sagittal radius (``lateral_insert_sagittal_radius_mm``, the medial-pivot variant), generated as
+one lattice over both halves. Meshes are generated here by hand (not by a trimesh
 primitive) because no primitive gives a trimmed torus patch or this height field with vertex rows
 exactly on the lowest points.
 """
@@ -84,6 +86,10 @@ class ParametricImplant:
       eminence_radius_mm: radius of the cap rounding the raised central region at z = 0.
       insert_width_ml_mm, insert_depth_ap_mm: insert footprint (ML x AP), centred in AP on the
         dish bottoms and in ML on the mid-plane.
+      lateral_insert_sagittal_radius_mm: sagittal dish radius of the lateral compartment (z > 0)
+        when it differs from the medial one (an asymmetric, medial-pivot-like insert: a
+        conforming medial dish and a flatter lateral one); None = ``insert_sagittal_radius_mm``
+        (symmetric). Across the raised central region the two sagittal curves blend smoothly.
     Meshing:
       femoral_spacing_mm, insert_spacing_mm: target edge length of the generated meshes.
     """
@@ -104,11 +110,12 @@ class ParametricImplant:
     insert_depth_ap_mm: float = 53.0
     femoral_spacing_mm: float = 0.3
     insert_spacing_mm: float = 0.3
+    lateral_insert_sagittal_radius_mm: float | None = None
     name: str = "builtin-cr"
 
     def __post_init__(self):
         for key, value in asdict(self).items():
-            if key == "name":
+            if key == "name" or (key == "lateral_insert_sagittal_radius_mm" and value is None):
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
                 raise ValueError(f"ParametricImplant.{key} must be a finite number, got {value!r}")
@@ -130,8 +137,10 @@ class ParametricImplant:
         if self.condyle_width_mm >= self.condyle_spacing_mm:
             raise ValueError(f"condyle_width_mm ({self.condyle_width_mm}) must be below condyle_spacing_mm")
         rs, rfi, ut = self.insert_sagittal_radius_mm, self.insert_frontal_radius_mm, self.insert_frontal_circle_halfwidth_mm
-        if 0.5 * self.insert_depth_ap_mm >= rs:
-            raise ValueError(f"insert_depth_ap_mm/2 ({0.5 * self.insert_depth_ap_mm}) must be below insert_sagittal_radius_mm ({rs})")
+        for label, radius in (("insert_sagittal_radius_mm", rs),
+                              ("lateral_insert_sagittal_radius_mm", self.lateral_insert_sagittal_radius_mm)):
+            if radius is not None and 0.5 * self.insert_depth_ap_mm >= radius:
+                raise ValueError(f"insert_depth_ap_mm/2 ({0.5 * self.insert_depth_ap_mm}) must be below {label} ({radius})")
         if ut >= rfi:
             raise ValueError(f"insert_frontal_circle_halfwidth_mm ({ut}) must be below insert_frontal_radius_mm ({rfi})")
         zc = 0.5 * self.condyle_spacing_mm
@@ -247,12 +256,23 @@ def _frontal_profile(p: ParametricImplant, z: np.ndarray) -> np.ndarray:
     return np.where(u < zf, cap, out)
 
 
+def _sagittal_rise(rs: float, dx: np.ndarray) -> np.ndarray:
+    return rs - np.sqrt(rs * rs - dx * dx)
+
+
 def insert_height_mm(p: ParametricImplant, x_mm, z_mm) -> np.ndarray:
     """Exact articular-surface height y (mm, insert frame) at x, z (mm), broadcast."""
     x0, y0 = p.lowest_point_mm
     rs = p.insert_sagittal_radius_mm
     dx = np.asarray(x_mm, dtype=float) - x0
-    return y0 + (rs - np.sqrt(rs * rs - dx * dx)) + _frontal_profile(p, z_mm)
+    sagittal = _sagittal_rise(rs, dx)
+    if p.lateral_insert_sagittal_radius_mm is not None:
+        # medial (z < 0) and lateral dishes, blended by a C1 smoothstep across the cap's width
+        zf = _eminence_tangent_mm(p)
+        w = np.clip((np.asarray(z_mm, dtype=float) + zf) / (2.0 * zf), 0.0, 1.0)
+        w = w * w * (3.0 - 2.0 * w)
+        sagittal = (1.0 - w) * sagittal + w * _sagittal_rise(p.lateral_insert_sagittal_radius_mm, dx)
+    return y0 + sagittal + _frontal_profile(p, z_mm)
 
 
 def insert_mesh(p: ParametricImplant = ParametricImplant()) -> trimesh.Trimesh:
@@ -262,10 +282,14 @@ def insert_mesh(p: ParametricImplant = ParametricImplant()) -> trimesh.Trimesh:
     x = _samples([x0 - hd, x0, x0 + hd], [1.0, 1.0], p.insert_spacing_mm)
     zc, ut, zf = 0.5 * p.condyle_spacing_mm, p.insert_frontal_circle_halfwidth_mm, _eminence_tangent_mm(p)
     z = _samples([-0.5 * p.insert_width_ml_mm, -zc - ut, -zc, -zc + ut, -zf, 0.0], [1.0] * 5, p.insert_spacing_mm)
+    if p.lateral_insert_sagittal_radius_mm is not None:  # asymmetric: one lattice over both halves
+        z = np.concatenate([z, -z[-2::-1]])
     X, Z = np.meshgrid(x, z, indexing="ij")
     verts = np.stack([X, insert_height_mm(p, X, Z), Z], axis=-1).reshape(-1, 3)
     # rows in +x, columns in +z: (d x) x (d z) points down, so flip for +y normals
     faces = _grid_faces(len(x), len(z), flip=True)
+    if p.lateral_insert_sagittal_radius_mm is not None:
+        return trimesh.Trimesh(verts, faces, process=False)
     seam = np.zeros(X.shape, bool)
     seam[:, -1] = True  # z = 0 column, shared by both halves
     verts, faces = _mirror_z(verts, faces, seam.ravel())
@@ -292,8 +316,9 @@ def femoral_signed_distance_mm(p: ParametricImplant, points_mm) -> np.ndarray:
 
 # Named design variants spanning what real inserts do (docs/geometry.md, "Design variants"): the
 # built-in CR default, an ultracongruent insert (sagittal and frontal radii close to the
-# femur's) and a flat-on-flat one (flat frontal profiles on both sides, wide condyles over a
-# narrower insert). Each is a set of overrides of ParametricImplant's defaults.
+# femur's), a flat-on-flat one (flat frontal profiles on both sides, wide condyles over a
+# narrower insert) and an asymmetric medial-pivot-like one (a conforming medial dish, a nearly
+# flat lateral one: the lateral condyle rolls back about the medial). Each is a set of overrides of ParametricImplant's defaults.
 VARIANTS = {
     "cr": {},
     "ultracongruent": {
@@ -308,6 +333,12 @@ VARIANTS = {
         "insert_frontal_circle_halfwidth_mm": 6.0,
         "insert_width_ml_mm": 66.0,
         "name": "flat-on-flat",
+    },
+    "medial-pivot": {
+        "insert_sagittal_radius_mm": 40.0,
+        "insert_frontal_radius_mm": 25.0,
+        "lateral_insert_sagittal_radius_mm": 120.0,
+        "name": "medial-pivot",
     },
 }
 
