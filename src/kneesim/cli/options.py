@@ -10,6 +10,9 @@ from kneesim.cli.main import CliError
 def add_implant_arguments(p) -> None:
     """Implant and EF options shared by the sub-commands that build an EF model."""
     g = p.add_argument_group("implant and EF contact (default: built-in implant, UHMWPE)")
+    g.add_argument("--variant", default=None, metavar="NAME", help=(
+        "a built-in parametric design instead of the default CR one: cr, ultracongruent, flat (flat-on-flat) "
+        "or medial-pivot (docs/geometry.md, 'Design variants')"))
     g.add_argument("--femoral", type=Path, help="femoral-component surface STL")
     g.add_argument("--insert", type=Path, help="tibial-insert articular-surface STL")
     g.add_argument("--units", choices=("mm", "m"), help="units of the STL files (required with them)")
@@ -37,6 +40,8 @@ def contact_spec_from_args(args):
 
     if (args.femoral is None) != (args.insert is None):
         raise CliError("--femoral and --insert must be given together")
+    if args.variant is not None and args.femoral is not None:
+        raise CliError("--variant names a built-in design; it cannot be combined with --femoral/--insert")
     if args.femoral is not None:
         if args.units is None:
             raise CliError("--units mm|m is required with --femoral/--insert (no unit is guessed)")
@@ -64,6 +69,12 @@ def contact_spec_from_args(args):
                 raise CliError(f"{opt} applies to meshes read from files (--femoral/--insert); the built-in "
                                "implant is generated in kneesim's axes, seated, with its origin on the flexion axis")
         implant = ImplantSpec()
+        if args.variant is not None:
+            from kneesim.geometry.parametric import VARIANTS
+
+            if args.variant not in VARIANTS:
+                raise CliError(f"--variant {args.variant!r}: unknown design; choose one of {', '.join(VARIANTS)}")
+            implant = ImplantSpec(params=dict(VARIANTS[args.variant]))
     from kneesim.geometry.grid import MAX_ELEMENTS_PER_COMPARTMENT
 
     grid = "63x35" if args.grid is None else args.grid
@@ -98,7 +109,7 @@ def _flexion_axis_arg(text):
 
 
 # dest of every option add_implant_arguments adds (None / False when not given)
-IMPLANT_OPTIONS = ("femoral", "insert", "units", "axes", "seat", "mirror", "skip_orientation_check",
+IMPLANT_OPTIONS = ("variant", "femoral", "insert", "units", "axes", "seat", "mirror", "skip_orientation_check",
                    "flexion_axis_mm", "grid", "modulus_mpa", "poisson", "thickness_mm", "law")
 
 
