@@ -135,7 +135,11 @@ def _jsonable(obj):
         return obj.tolist()
     if isinstance(obj, Path):
         return str(obj)
-    if hasattr(obj, "describe"):
+    from kneesim.dynamics.mounting import InsertMounting, MountedContact
+    from kneesim.dynamics.profile import LoadProfile
+    from kneesim.dynamics.restraints import Restraint
+
+    if isinstance(obj, (LoadProfile, Restraint, InsertMounting, MountedContact)):  # the settings' objects
         return obj.describe()
     raise TypeError(f"summary value of type {type(obj).__name__} is not JSON-serialisable: {obj!r}")
 

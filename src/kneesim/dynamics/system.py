@@ -6,25 +6,20 @@ the right-hand side, Jacobian and static residual that scipy's ``OdeSolver`` cla
 ``least_squares`` call, with the contact model evaluated from Python and its evaluations
 counted by purpose.
 
-Two small formulas stay in numpy here: the relative pose (:func:`kneesim.dynamics.machine.relative_pose`)
-and the restraint springs (:class:`kneesim.dynamics.restraints.Restraint`), the public
-reference functions the compiled ones (``relative_pose_into``, ``restraint_loads``) are tested
-against. They round the degree conversion as ``x * (180 / pi)``, the compiled ones as
-``x * 180 / pi``; the static start depends on those last bits (on the real implant a static
-start moved by 2.5e-6 mm that way, and the reduced study's surrogate simulation then ran away),
-so the static start, the scipy path and the output rows keep the rounding they always had,
-while the compiled integrator keeps its own.
+The relative pose and the restraint springs are the compiled ones too (``relative_pose_into``,
+``restraint_loads``): the static start, the scipy path and the compiled integrator evaluate the
+same bits. The numpy :func:`kneesim.dynamics.machine.relative_pose` and
+:class:`kneesim.dynamics.restraints.Restraint` methods are the public reference functions those
+are tested against (they round the degree conversion as ``x * (180 / pi)``, the compiled ones as
+``x * 180 / pi``: equal to the last bit or two).
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
 from kneesim.contact.base import LayerPenetrationError
 from kneesim.dynamics import compiled
-from kneesim.dynamics.machine import relative_pose
 
 # Scale of the state for tolerances and finite differences: [a, m mm, psi rad, s mm, phi rad].
 _Q_SCALE = np.array([1.0, 1.0, 0.02, 1.0, 0.02])
@@ -94,13 +89,15 @@ class _System:
     @staticmethod
     def pose(q, theta) -> np.ndarray:
         """Relative pose (6,) [mm, deg] of machine coordinates ``q`` (5,) at flexion ``theta`` rad."""
-        return relative_pose(q, theta)
+        pose = np.empty(6)
+        compiled.relative_pose_into(np.asarray(q, dtype=float), float(theta), pose)
+        return pose
 
     def applied(self, t, q) -> np.ndarray:
         """Generalized applied inputs (3,) [axial N, AP N, IE N·mm] incl. restraint springs."""
         inp = self.inputs(t)
-        return np.array([inp[3], inp[4] + float(self.restraint.ap_force_N(q[0])),
-                         inp[5] + float(self.restraint.ie_torque_Nmm(math.degrees(q[2])))])
+        f_ap, t_ie = compiled.restraint_loads(np.asarray(q, dtype=float), self.data)
+        return np.array([inp[3], inp[4] + f_ap, inp[5] + t_ie])
 
     def contact(self, t, q, theta):
         key = (t, *q)
