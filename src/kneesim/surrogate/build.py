@@ -66,7 +66,11 @@ MAX_CANDIDATES = 100_000
 MAX_TRAINING_POINTS = 10_000
 # BuildSettings fields that change neither which static analyses run nor their start points.
 _NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
-                       "fit_initial_forward")
+                       "fit_initial_forward", "kernel_sharing")
+KERNEL_SHARING = ("none", "stage")
+# With kernel_sharing="stage", the outputs of one stage of the load pipeline that share one
+# kernel (kriging.fit_shared): one kernel vector per stage and call instead of one per output.
+SHARED_GROUPS = (("Fy", "Tx"), ("Fx", "Fz", "Ty", "Tz"), ("yt", "xr"))
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,13 @@ class BuildSettings:
     load_ratio_pad: keep the surrogate's loads physical outside its training data (no load at
     ``Fy <= 0``; loads per unit Fy clipped to the training set's range widened by this fraction
     of it; :func:`kneesim.surrogate.model.load_ratio_box`); None: no such limits.
+    kernel_sharing: "none" (the study: every final model has its own correlation and length
+    scales, chosen per output by CV) or "stage": the models of one pipeline stage (``Fy, Tx``;
+    ``Fx, Fz, Ty, Tz``; the reference pose's ``yt, xr``) share one correlation and one set of
+    length scales (maximum summed likelihood, :func:`kneesim.surrogate.kriging.fit_shared`),
+    each with its own trend (chosen per output among ``trends`` by LOO), variance and weights;
+    (trend, correlation) of the shared fit chosen by the smallest product of the outputs' LOO
+    RMSEs. One kernel vector then serves a stage: 3 per load evaluation instead of 8.
     chunk_size: static analyses per executor task. workers: local processes when no executor is
     given (None = all cores); does not change the result.
     """
@@ -106,6 +117,7 @@ class BuildSettings:
     reference_load: bool = True
     load_ratio_pad: float | None = 0.1
     static: StaticSettings = field(default_factory=StaticSettings)
+    kernel_sharing: str = "stage"
     chunk_size: int = 4
     workers: int | None = None
 
@@ -129,6 +141,8 @@ class BuildSettings:
         bad = [t for t in self.trends if t not in (0, 1, 2, 3)]
         if bad or not self.trends:
             raise ValueError(f"BuildSettings.trends must be a non-empty subset of 0..3, got {self.trends}")
+        if self.kernel_sharing not in KERNEL_SHARING:
+            raise ValueError(f"BuildSettings.kernel_sharing must be one of {KERNEL_SHARING}, got {self.kernel_sharing!r}")
         bad = [c for c in self.correlations + (self.initial_correlation,) if c not in ALL_CORRELATIONS]
         if bad or not self.correlations:
             raise ValueError(f"BuildSettings: unknown correlation(s) {bad}; choose from {ALL_CORRELATIONS}")
@@ -178,6 +192,66 @@ def _fit_pair(X, y, trend: int, correlation: str, kw: dict):
         return None, row
     model, table = select_by_cv(X, y, trends=(trend,), correlations=(correlation,), **kw)
     return model.to_dict(), table[0]
+
+
+def _fit_group(X, Y, trend: int, correlation: str, trends, continuations, kw: dict):
+    """Worker task: one shared fit of a stage's outputs (``kriging.fit_shared``); (Kriging
+    dicts or None, CV rows)."""
+    from kneesim.surrogate.kriging import fit_shared, n_trend_terms
+
+    if X.shape[0] <= n_trend_terms(X.shape[1], trend):
+        row = {"trend": int(trend), "correlation": correlation, "shared_trend": int(trend),
+               "skipped": f"n = {X.shape[0]} <= {n_trend_terms(X.shape[1], trend)} trend terms"}
+        return None, [dict(row) for _ in range(Y.shape[1])]
+    models, rows = fit_shared(X, Y, trend, correlation, trends=trends, continuations=continuations, **kw)
+    return [m.to_dict() for m in models], rows
+
+
+def _fit_shared_outputs(jobs: dict, pairs, trends, executor, kw: dict, progress: bool, desc: str):
+    """As :func:`_fit_outputs`, for ``kernel_sharing="stage"``: the outputs of each of
+    :data:`SHARED_GROUPS` present in ``jobs`` (same X and options but ``continuation``) fitted
+    together per (trend, correlation) pair; the pair with the smallest sum of log LOO RMSEs
+    wins (ties: first pair). Outputs in no group are fitted alone."""
+    import math
+
+    from tqdm.auto import tqdm
+
+    from kneesim.surrogate.kriging import Kriging
+
+    groups = [g for g in SHARED_GROUPS if all(n in jobs for n in g)]
+    alone = {n: job for n, job in jobs.items() if not any(n in g for g in groups)}
+    models, tables, chosen = _fit_outputs(alone, pairs, executor, kw, progress, desc) if alone else ({}, {}, {})
+    futs = {}
+    for g in groups:
+        X = jobs[g[0]][0]
+        Y = np.column_stack([jobs[n][1] for n in g])
+        options = {k: v for k, v in jobs[g[0]][2].items() if k != "continuation"}
+        conts = [jobs[n][2].get("continuation") for n in g]
+        for t, c in pairs:
+            futs[(g, t, c)] = executor.submit(_fit_group, X, Y, t, c, trends, conts, {**kw, **options})
+    done = {}
+    with tqdm(total=len(futs), desc=desc + " (shared)", disable=not progress or not futs, unit="fit") as bar:
+        for key, fut in futs.items():  # collected in submission order: deterministic
+            done[key] = fut.result()
+            bar.update(1)
+    for g in groups:
+        best = None
+        for t, c in pairs:
+            dicts, rows = done[(g, t, c)]
+            for name, row in zip(g, rows):
+                tables.setdefault(name, []).append(row)
+            if dicts is None:
+                continue
+            score = sum(math.log(max(r["loo_rmse"], 1e-300)) for r in rows)
+            if best is None or score < best[0]:
+                best = (score, dicts, rows)
+        if best is None:
+            raise ValueError(f"no shared Kriging model of {g} could be fitted: {[tables[n] for n in g]}")
+        for name, d, row in zip(g, best[1], best[2]):
+            models[name] = Kriging.from_dict(d)
+            chosen[name] = {**{k: row[k] for k in ("trend", "correlation", "loo_rmse", "shared_trend")},
+                            "shared_with": list(g)}
+    return models, tables, chosen
 
 
 def _input_box(X: np.ndarray, space: DesignSpace, columns) -> tuple[np.ndarray, np.ndarray]:
@@ -362,14 +436,18 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     tr = _training(results, accepted)
     pairs = [(t, c) for c in settings.correlations for t in settings.trends]
     # Inverse models first: their yt, xr give the reference-load pose the forward models use.
+    final_fit = _fit_outputs
+    if settings.kernel_sharing == "stage":
+        def final_fit(jobs, pairs, executor, kw, progress, desc):
+            return _fit_shared_outputs(jobs, pairs, settings.trends, executor, kw, progress, desc)
     jobs = _inverse_jobs(tr, space)
-    models, cv_table, chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
+    models, cv_table, chosen = final_fit(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
     reference = None
     if settings.reference_load:
         reference = (float(np.mean(space.ranges["Fy"])), float(np.mean(space.ranges["Tx"])))
     reduced = reduce_poses(tr["poses"], models, reference)
     jobs = _forward_jobs(reduced, tr["loads"], space)
-    fwd, fwd_table, fwd_chosen = _fit_outputs(jobs, pairs, executor, kw, progress, "Kriging fits (final forward, CV)")
+    fwd, fwd_table, fwd_chosen = final_fit(jobs, pairs, executor, kw, progress, "Kriging fits (final forward, CV)")
     models.update(fwd)
     cv_table = {**fwd_table, **cv_table}
     chosen = {**fwd_chosen, **chosen}

@@ -17,27 +17,33 @@ slots by name, ``data[P_...]``):
 
 ======================  ===================================================================
 ``P_MAGIC``             ``PACK_MAGIC`` (7040627.0, "kns"), checked on every call
-``P_VERSION``           ``PACK_VERSION`` (3.0)
+``P_VERSION``           ``PACK_VERSION`` (4.0)
 ``P_SCRATCH``           ``s0``: offset of the scratch area (= payload length)
-``P_SCRATCH_LEN``       scratch length (12 + the largest ``record_scratch_size``)
+``P_SCRATCH_LEN``       scratch length (S_PREDICT + the largest ``record_scratch_size``)
 ``P_LEN``               total length ``len(data)``
 ``P_FORWARD_BOX``       offset of the forward box: lower (6), upper (6) [xt, yt, zt mm, xr, yr, zr deg]
 ``P_INVERSE_BOX``       offset of the inverse box: lower (6), upper (6) [Fy N, Tx N·mm, xt, zt mm, yr, zr deg]
-``P_FY``, ``P_TX``      offsets of the Kriging records Fy, Tx (functions of the pose)
-``P_FX`` .. ``P_TZ``    offsets of the Kriging records Fx, Fz, Ty, Tz (functions of the inverse inputs)
+``P_FORWARD``           offset of the stage block of the forward models Fy, Tx (functions of the pose)
+``P_LOADS``             offset of the stage block of Fx, Fz, Ty, Tz (functions of the inverse inputs)
 ``P_REF_LOAD``          offset of the reference load (Fy_ref N, Tx_ref N·mm), 0 if the model has none
-``P_REF_YT``,           offsets of the records yt, xr (inverse models giving the reference-load
-``P_REF_XR``            pose; 0 if no reference load)
+``P_REF``               offset of the stage block of yt, xr (inverse models giving the
+                        reference-load pose; 0 if no reference load)
 ``P_RATIO_BOX``         offset of the load-ratio box: lower (6), upper (6) of the loads per unit
                         Fy (``SurrogateContactModel.load_ratio_box``), 0 if the model has none
-boxes, records          one record per model, as :func:`kneesim.surrogate.kriging_packed.pack_kriging`
+stage blocks            ``[m, offset_1 .. offset_m]``: the stage's records, evaluated in order,
+                        each giving the next K of the stage's outputs (K = its ``REC_K``).
+                        Consecutive models that share one kernel (``kriging_packed.shares_kernel``:
+                        fitted by ``kriging.fit_shared``) are one group record, so one kernel
+                        vector serves them all; others one record each
+records                 as :func:`kneesim.surrogate.kriging_packed.pack_kriging_group`
                         (its ``record[REC_LEN]`` is its own length; the layout is documented
-                        there: header, lower, inv_range, w, beta, trend recursion, training
-                        points transposed and scaled, alpha)
+                        there: header, lower, inv_range, w, trend recursion, training points
+                        transposed and scaled, then per output beta, alpha)
 ``data[s0+S_Z:+6]``     scratch: the inverse inputs z = (Fy, Tx, xt, zt, yr, zr) of this call
 ``data[s0+S_W:+6]``     scratch: the forward models' input (the reduced pose, see
                         :meth:`SurrogateContactModel.reduced_pose`)
-``data[s0+S_PREDICT:]`` scratch for :func:`~kneesim.surrogate.kriging_packed.predict_record`
+``data[s0+S_OUT:+6]``   scratch: one stage's outputs
+``data[s0+S_PREDICT:]`` scratch for :func:`~kneesim.surrogate.kriging_packed.predict_record_into`
 ======================  ===================================================================
 
 The scratch area is written by every call (so that nothing is allocated per call): ``data``
@@ -50,7 +56,8 @@ import numpy as np
 from numba import njit
 
 from kneesim.geometry.pose import validate_pose
-from kneesim.surrogate.kriging_packed import REC_LEN, pack_kriging, predict_record, record_scratch_size
+from kneesim.surrogate.kriging_packed import (REC_K, REC_LEN, pack_kriging_group, predict_record_into,
+                                              record_scratch_size, shares_kernel)
 
 __all__ = ["PACK_MAGIC", "PACK_VERSION", "PackedSurrogate", "pack_surrogate", "reduced_pose_packed",
            "surrogate_loads_packed"]
@@ -60,13 +67,25 @@ LOAD_OUTPUTS = ("Fx", "Fz", "Ty", "Tz")  # functions of SAMPLE_NAMES, used by lo
 REFERENCE_OUTPUTS = ("yt", "xr")  # give the reference-load pose
 
 PACK_MAGIC = 7040627.0  # 0x6B6E73, "kns"
-PACK_VERSION = 3.0
-(P_MAGIC, P_VERSION, P_SCRATCH, P_SCRATCH_LEN, P_LEN, P_FORWARD_BOX, P_INVERSE_BOX, P_FY, P_TX,
- P_FX, P_FZ, P_TY, P_TZ, P_REF_LOAD, P_REF_YT, P_REF_XR, P_RATIO_BOX) = range(17)
-_HEADER = 18
+PACK_VERSION = 4.0  # 4: stage blocks of (group) records; 3: one record per model
+(P_MAGIC, P_VERSION, P_SCRATCH, P_SCRATCH_LEN, P_LEN, P_FORWARD_BOX, P_INVERSE_BOX, P_FORWARD, P_LOADS,
+ P_REF_LOAD, P_REF, P_RATIO_BOX) = range(12)
+_HEADER = 12
 BOX_UPPER = 6  # a box block is lower (6), then upper (6): upper[j] at offset BOX_UPPER + j
-S_Z, S_W, S_PREDICT = 0, 6, 12  # scratch offsets: inverse inputs z (6), reduced pose w (6), predictor's
+S_Z, S_W, S_OUT, S_PREDICT = 0, 6, 12, 18  # scratch offsets: z (6), w (6), stage outputs (6), predictor's
 _D = 6
+
+
+def _stage_records(models) -> list:
+    """The records of one stage: runs of consecutive models sharing one kernel as one group
+    record each (``pack_kriging_group``), in the stage's output order."""
+    groups: list = []
+    for m in models:
+        if groups and shares_kernel(groups[-1][0], m):
+            groups[-1].append(m)
+        else:
+            groups.append([m])
+    return [pack_kriging_group(g) for g in groups]
 
 
 def pack_surrogate(model) -> np.ndarray:
@@ -74,45 +93,61 @@ def pack_surrogate(model) -> np.ndarray:
     :func:`surrogate_loads_packed` evaluates; a new array, independent of ``model`` (a
     :class:`kneesim.surrogate.model.SurrogateContactModel`: its ``forward``, ``inverse``,
     ``forward_box``, ``inverse_box``, ``reference_load`` and ``load_ratio_box``)."""
-    names = FORWARD_OUTPUTS + LOAD_OUTPUTS
-    models = [model.forward[n] for n in FORWARD_OUTPUTS] + [model.inverse[n] for n in LOAD_OUTPUTS]
+    stages = [(P_FORWARD, FORWARD_OUTPUTS, [model.forward[n] for n in FORWARD_OUTPUTS]),
+              (P_LOADS, LOAD_OUTPUTS, [model.inverse[n] for n in LOAD_OUTPUTS])]
     if model.reference_load is not None:
-        names += REFERENCE_OUTPUTS
-        models += [model.inverse[n] for n in REFERENCE_OUTPUTS]
-    for name, m in zip(names, models):
-        if m.lower_.shape != (_D,):
-            raise ValueError(f"pack_surrogate: model {name!r} has {m.lower_.shape[0]} inputs, expected {_D}")
-    records = [pack_kriging(m) for m in models]
-    boxes = [np.concatenate([np.asarray(lo, float), np.asarray(hi, float)])
-             for lo, hi in (model.forward_box, model.inverse_box)]
-    blocks = boxes + records[:6]
+        stages.append((P_REF, REFERENCE_OUTPUTS, [model.inverse[n] for n in REFERENCE_OUTPUTS]))
+    for _, names, models in stages:
+        for name, m in zip(names, models):
+            if m.lower_.shape != (_D,):
+                raise ValueError(f"pack_surrogate: model {name!r} has {m.lower_.shape[0]} inputs, expected {_D}")
+    blocks: list = []  # (header slot or None, array)
+    for slot, lo_hi in ((P_FORWARD_BOX, model.forward_box), (P_INVERSE_BOX, model.inverse_box)):
+        blocks.append((slot, np.concatenate([np.asarray(b, dtype=float) for b in lo_hi])))
     if model.reference_load is not None:
-        blocks += [np.asarray(model.reference_load, dtype=float)] + records[6:]
-    ratio_block = None
+        blocks.append((P_REF_LOAD, np.asarray(model.reference_load, dtype=float)))
     if model.load_ratio_box is not None:
-        ratio_block = len(blocks)
-        blocks.append(np.concatenate([np.asarray(b, dtype=float) for b in model.load_ratio_box]))
-    offsets = np.cumsum([_HEADER] + [b.size for b in blocks])[:-1]
-    s0 = int(offsets[-1] + blocks[-1].size)
-    scratch = S_PREDICT + max(record_scratch_size(r) for r in records)
+        blocks.append((P_RATIO_BOX, np.concatenate([np.asarray(b, dtype=float) for b in model.load_ratio_box])))
+    stage_records = [(slot, _stage_records(models)) for slot, _, models in stages]
+    # offsets: header, the small blocks, then per stage its index block and its records
+    pos = _HEADER + sum(b.size for _, b in blocks)
+    for slot, records in stage_records:
+        index = np.zeros(1 + len(records))
+        index[0] = len(records)
+        pos += index.size
+        for r, rec in enumerate(records):
+            index[1 + r] = pos
+            pos += rec.size
+        blocks.append((slot, index))
+        blocks += [(None, rec) for rec in records]
+    s0 = pos
+    scratch = S_PREDICT + max(record_scratch_size(rec) for _, recs in stage_records for rec in recs)
     header = np.zeros(_HEADER)
     header[P_MAGIC], header[P_VERSION] = PACK_MAGIC, PACK_VERSION
     header[P_SCRATCH], header[P_SCRATCH_LEN], header[P_LEN] = s0, scratch, s0 + scratch
-    # blocks in slot order: the two boxes, Fy .. Tz, then the reference load, yt, xr if any
-    n_slots = len(blocks) - (ratio_block is not None)
-    header[P_FORWARD_BOX:P_FORWARD_BOX + n_slots] = offsets[:n_slots]
-    if ratio_block is not None:
-        header[P_RATIO_BOX] = offsets[ratio_block]
-    data = np.concatenate([header] + blocks + [np.zeros(scratch)])
-    assert data.size == s0 + scratch
+    out = [header]
+    offset = _HEADER
+    for slot, b in blocks:  # in the order the offsets above were counted
+        if slot is not None:
+            header[slot] = offset
+        out.append(b)
+        offset += b.size
+    data = np.concatenate(out + [np.zeros(scratch)])
+    assert data.size == s0 + scratch and offset == s0
     return data
 
 
 @njit(cache=True)
-def _record(data, slot):
-    """Kriging record whose offset is in data[slot]."""
-    o = int(data[slot])
-    return data[o : o + int(data[o + REC_LEN])]
+def _eval_stage(x, data, slot, scratch, out):
+    """The outputs of the stage whose block offset is in data[slot] at x (6,), into out."""
+    b = int(data[slot])
+    pos = 0
+    for r in range(int(data[b])):
+        o = int(data[b + 1 + r])
+        rec = data[o : o + int(data[o + REC_LEN])]
+        k = int(rec[REC_K])
+        predict_record_into(x, rec, scratch, out[pos : pos + k])
+        pos += k
 
 
 @njit(cache=True)
@@ -137,24 +172,34 @@ def _within_ratio(value, fy, lo, hi):
 
 
 @njit(cache=True)
-def _reduce_pose(pose, data, z, w, scratch):
+def _reduce_pose(pose, data, z, w, stage_out, scratch):
     """The forward models' input w (6,): ``pose`` with yt and xr measured from the
-    reference-load pose when the model has a reference load (z is scratch), else the pose."""
+    reference-load pose when the model has a reference load (z, stage_out are scratch), else
+    the pose."""
     for j in range(6):
         w[j] = pose[j]
     ref = int(data[P_REF_LOAD])
     if ref > 0:  # forward models take the pose measured from the reference-load pose
         z[0], z[1], z[2], z[3], z[4], z[5] = data[ref], data[ref + 1], pose[0], pose[2], pose[4], pose[5]
-        w[1] -= predict_record(z, _record(data, P_REF_YT), scratch)
-        w[3] -= predict_record(z, _record(data, P_REF_XR), scratch)
+        _eval_stage(z, data, P_REF, scratch, stage_out)
+        w[1] -= stage_out[0]
+        w[3] -= stage_out[1]
+
+
+@njit(cache=True)
+def _scratch(data):
+    """(z, w, stage outputs, predictor scratch) views of the scratch area."""
+    s0 = int(data[P_SCRATCH])
+    return (data[s0 + S_Z : s0 + S_Z + 6], data[s0 + S_W : s0 + S_W + 6], data[s0 + S_OUT : s0 + S_OUT + 6],
+            data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])])
 
 
 @njit(cache=True)
 def reduced_pose_packed(pose, data, out):
     """Fill out (6,) with the forward models' input at pose (6,) [mm, deg] (see
     ``SurrogateContactModel.reduced_pose``); data as for :func:`surrogate_loads_packed`."""
-    s0 = int(data[P_SCRATCH])
-    _reduce_pose(pose, data, data[s0 + S_Z : s0 + S_Z + 6], out, data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])])
+    z, _, stage_out, scratch = _scratch(data)
+    _reduce_pose(pose, data, z, out, stage_out, scratch)
 
 
 @njit(cache=True)
@@ -174,13 +219,10 @@ def surrogate_loads_packed(pose, data, out):
         for j in range(6):
             out[j] = np.nan
         return False
-    s0 = int(data[P_SCRATCH])
-    z = data[s0 + S_Z : s0 + S_Z + 6]
-    w = data[s0 + S_W : s0 + S_W + 6]
-    scratch = data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])]
-    _reduce_pose(pose, data, z, w, scratch)
-    fy = predict_record(w, _record(data, P_FY), scratch)
-    tx = predict_record(w, _record(data, P_TX), scratch)
+    z, w, stage_out, scratch = _scratch(data)
+    _reduce_pose(pose, data, z, w, stage_out, scratch)
+    _eval_stage(w, data, P_FORWARD, scratch, stage_out)
+    fy, tx = stage_out[0], stage_out[1]
     rb = int(data[P_RATIO_BOX])
     if rb > 0:  # physical loads (SurrogateContactModel.loads): lift-off, ratios per unit Fy
         if not fy > 0.0:
@@ -189,12 +231,9 @@ def surrogate_loads_packed(pose, data, out):
             return False
         tx = _within_ratio(tx, fy, data[rb + 3], data[rb + BOX_UPPER + 3])
     z[0], z[1], z[2], z[3], z[4], z[5] = fy, tx, pose[0], pose[2], pose[4], pose[5]
-    out[0] = predict_record(z, _record(data, P_FX), scratch)
-    out[1] = fy
-    out[2] = predict_record(z, _record(data, P_FZ), scratch)
-    out[3] = tx
-    out[4] = predict_record(z, _record(data, P_TY), scratch)
-    out[5] = predict_record(z, _record(data, P_TZ), scratch)
+    _eval_stage(z, data, P_LOADS, scratch, stage_out)
+    out[0], out[1], out[2] = stage_out[0], fy, stage_out[1]
+    out[3], out[4], out[5] = tx, stage_out[2], stage_out[3]
     if rb > 0:
         for j in (0, 2, 4, 5):
             out[j] = _within_ratio(out[j], fy, data[rb + j], data[rb + BOX_UPPER + j])

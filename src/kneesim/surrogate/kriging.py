@@ -54,6 +54,7 @@ except ImportError:  # pragma: no cover - optional: fitting still works, only sl
 __all__ = [
     "CORRELATIONS",
     "Kriging",
+    "fit_shared",
     "n_trend_terms",
     "select_by_cv",
     "trend_exponents",
@@ -157,8 +158,8 @@ class _Factorisation:
     q: np.ndarray  # (n, p) orthonormal factor of L^-1 F
     g: np.ndarray  # (p, p) upper-triangular factor of L^-1 F
     beta: np.ndarray  # (p,) GLS trend coefficients (standardised output)
-    alpha: np.ndarray  # (n,) R^-1 (y - F beta) (standardised output)
-    sigma2: float  # ML process variance (standardised output)
+    alpha: np.ndarray  # (n,) R^-1 (y - F beta) (standardised output); (n, K) for K outputs
+    sigma2: float  # ML process variance (standardised output); (K,) for K outputs
     objective: float  # negative profile log-likelihood, constants dropped
     corr: np.ndarray  # (n, n) R without nugget
 
@@ -181,9 +182,14 @@ def _factorise(code, s, f, ys, nugget) -> _Factorisation | None:
         return None  # trend columns numerically dependent at these points
     beta = scipy.linalg.solve_triangular(g, q.T @ y_t, check_finite=False)
     r_t = y_t - f_t @ beta
-    sigma2 = max(float(r_t @ r_t) / n, np.finfo(float).tiny)
     alpha = scipy.linalg.solve_triangular(chol, r_t, lower=True, trans=1, check_finite=False)
-    objective = 0.5 * n * math.log(sigma2) + float(np.sum(np.log(np.diag(chol))))
+    log_det_half = float(np.sum(np.log(np.diag(chol))))
+    if ys.ndim == 2:  # K outputs sharing R: the sum of their objectives (Kriging.shared_theta)
+        sigma2 = np.maximum(np.einsum("ik,ik->k", r_t, r_t) / n, np.finfo(float).tiny)
+        objective = 0.5 * n * float(np.sum(np.log(sigma2))) + ys.shape[1] * log_det_half
+        return _Factorisation(chol, q, g, beta, alpha, sigma2, objective, corr)
+    sigma2 = max(float(r_t @ r_t) / n, np.finfo(float).tiny)
+    objective = 0.5 * n * math.log(sigma2) + log_det_half
     return _Factorisation(chol, q, g, beta, alpha, sigma2, objective, corr)
 
 
@@ -234,7 +240,11 @@ class _Objective:
             # push toward shorter length scales, where R is better conditioned
             return _PENALTY, np.full(self.d, float(self.ys.shape[0]))
         w = _cho_inverse(fac.chol)
-        w -= np.outer(fac.alpha, fac.alpha) / fac.sigma2
+        if self.ys.ndim == 2:  # sum over the K outputs: K R^-1 - sum_k alpha_k alpha_k^T / sigma2_k
+            w *= self.ys.shape[1]
+            w -= (fac.alpha / fac.sigma2) @ fac.alpha.T
+        else:
+            w -= np.outer(fac.alpha, fac.alpha) / fac.sigma2
         if self.code == 2:
             r = np.sqrt(s)
             dfac = (5.0 / 3.0) * (1.0 + _SQRT5 * r) * np.exp(-_SQRT5 * r)
@@ -355,8 +365,35 @@ class Kriging:
 
     def fit(self, X, y) -> "Kriging":
         """Fit to X (n, d) in input units and y (n,) in output units; returns self."""
+        X, y, lower, upper = self._checked(X, _check_matrix("y", y, 1))
+        with self._blas_limit():
+            return self._fit(X, y, lower, upper)
+
+    def shared_theta(self, X, Y) -> np.ndarray:
+        """Length scales (d,) shared by K outputs Y (n, K) of the same inputs X (n, d): those
+        that minimise the sum of the K negative profile log-likelihoods, each output with its
+        own GLS trend (this model's order) and process variance but one correlation matrix
+        (the likelihood of K independent processes with a common correlation; as each
+        output's term is n/2 log sigma_k^2 + 1/2 log det R, the sum does not depend on the
+        outputs' units). With ``theta`` given, that. Used by :func:`fit_shared`."""
+        X, Y, lower, upper = self._checked(X, _check_matrix("Y", Y, 2))
+        if self.theta is not None:
+            return self.theta.copy()
+        self.lower_, self.upper_ = lower, upper
+        code = _CODE[self.correlation]
+        u = self._scaled(X)
+        f = _trend_matrix(2.0 * u - 1.0, trend_exponents(X.shape[1], self.trend))
+        std = Y.std(axis=0)
+        ys = (Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0)
+        diff = np.abs(u.T[:, :, None] - u.T[:, None, :])
+        dist_pow = diff if code == 1 else diff * diff
+        del diff
+        with self._blas_limit():
+            return self._optimise(code, dist_pow, f, ys, X.shape[1])
+
+    def _checked(self, X, y):
+        """(X, y, lower, upper) after the checks of ``fit`` (y: (n,) or (n, K))."""
         X = _check_matrix("X", X, 2)
-        y = _check_matrix("y", y, 1)
         n, d = X.shape
         if y.shape[0] != n:
             raise ValueError(f"Kriging: X has {n} rows but y has {y.shape[0]} values")
@@ -383,9 +420,7 @@ class Kriging:
             raise ValueError(f"Kriging: continuation must have {d} entries, got {len(self.continuation)}")
         if self.theta is not None and (self.theta.shape != (d,) or np.any(~(self.theta > 0))):
             raise ValueError(f"Kriging: theta must be {d} positive length scales, got {self.theta}")
-
-        with self._blas_limit():
-            return self._fit(X, y, lower, upper)
+        return X, y, lower, upper
 
     def _fit(self, X, y, lower, upper) -> "Kriging":
         n, d = X.shape
@@ -675,6 +710,56 @@ def select_by_cv(X, y, trends=(0, 1, 2, 3), correlations=CORRELATIONS, **kw):
     if best is None:
         raise ValueError(f"select_by_cv: no (trend, correlation) pair could be fitted with n = {X.shape[0]}")
     return best, table
+
+
+# -------------------------------------------------------- outputs sharing one correlation
+def fit_shared(X, Y, trend: int = 3, correlation: str = "gaussian", trends=None, continuations=None, **kw):
+    """K models of the outputs Y (n, K) of the same inputs X (n, d) with one correlation and
+    one set of length scales (:meth:`Kriging.shared_theta`, fitted with a trend of order
+    ``trend``), each with its own GLS trend, process variance and weights, so that one kernel
+    vector r(x) serves all K predictions (the packed group record,
+    :func:`kneesim.surrogate.kriging_packed.pack_kriging_group`).
+
+    ``trends``: each output's trend order is then chosen among these by its leave-one-out
+    RMSE at the shared length scales (None: ``trend`` for all). ``continuations``: K
+    ``continuation`` arguments of ``Kriging``, one per output (None: none); it only changes
+    predictions outside the box, not the fit. ``kw`` goes to ``Kriging``.
+    Returns (models [K], rows [K]): rows as :func:`select_by_cv`'s, plus ``shared_trend``
+    (the order the length scales were fitted with) and ``shared_neg_log_likelihood``.
+    """
+    X = _check_matrix("X", X, 2)
+    Y = _check_matrix("Y", Y, 2)
+    kw = dict(kw)
+    kw.pop("theta", None)
+    kw.pop("continuation", None)
+    if continuations is not None and len(continuations) != Y.shape[1]:
+        raise ValueError(f"fit_shared: {len(continuations)} continuations for {Y.shape[1]} outputs")
+    start = time.perf_counter()
+    joint = Kriging(trend=trend, correlation=correlation, **kw)
+    theta = joint.shared_theta(X, Y)
+    bounds = (joint.lower_, joint.upper_)
+    kw["bounds"] = bounds
+    models, rows = [], []
+    for k in range(Y.shape[1]):
+        best = None
+        for t in (trend,) if trends is None else tuple(trends):
+            if X.shape[0] <= n_trend_terms(X.shape[1], t):
+                continue
+            cont = None if continuations is None else continuations[k]
+            model = Kriging(trend=t, correlation=correlation, theta=theta, continuation=cont, **kw).fit(X, Y[:, k])
+            loo = model.loo_residuals()
+            rmse = float(np.sqrt(np.mean(loo**2)))
+            if best is None or rmse < best[1]:
+                best = (model, rmse, float(np.max(np.abs(loo))))
+        if best is None:
+            raise ValueError(f"fit_shared: no trend order could be fitted with n = {X.shape[0]}")
+        model, rmse, max_abs = best
+        models.append(model)
+        rows.append({"trend": int(model.trend), "correlation": correlation, "loo_rmse": rmse,
+                     "loo_max_abs": max_abs, "neg_log_likelihood": float(model.neg_log_likelihood_),
+                     "theta": theta.tolist(), "nugget_used": float(model.nugget_used_),
+                     "shared_trend": int(trend), "fit_s": time.perf_counter() - start})
+    return models, rows
 
 
 # Moved by job (compiled predictor, fast exp); still importable from here for older code. Lazy,

@@ -2,8 +2,10 @@
 evaluate them.
 
 One job: :func:`pack_kriging` turns a fitted :class:`kneesim.surrogate.kriging.Kriging` into one
-record (layout below), :func:`predict_record` evaluates it at one point with no allocation (so
-that it runs inside a numba ``cfunc`` on raw pointers: the surrogate's packed loads,
+record (layout below), :func:`pack_kriging_group` several models that share one kernel
+(``kriging.fit_shared``) into one group record, :func:`predict_record_into` /
+:func:`predict_record` evaluate a record at one point with no allocation (so that they run
+inside a numba ``cfunc`` on raw pointers: the surrogate's packed loads,
 :mod:`kneesim.surrogate.compiled`), and :class:`KrigingStack` evaluates several records at one
 point in one call. ``Kriging.predict`` (numpy) is the independent reference in the tests.
 """
@@ -17,23 +19,28 @@ from numba import njit
 from kneesim.surrogate.fast_exp import _FASTMATH, _expneg
 from kneesim.surrogate.kriging import _CODE, _SQRT5, CONTINUATION_AT_LEAST, CONTINUATION_CONSTANT, Kriging
 
-__all__ = ["KrigingStack", "pack_kriging", "predict_record", "record_scratch_size"]
+__all__ = ["KrigingStack", "pack_kriging", "pack_kriging_group", "predict_record", "predict_record_into",
+           "record_scratch_size", "shares_kernel"]
 
 
-# One model packed in one float64 record (everything as floats, so that a whole surrogate
-# fits in one flat array that a compiled ODE right-hand side can take as a raw pointer):
+# K >= 1 models sharing one kernel (same training inputs, input box, correlation and length
+# scales: ``kriging.fit_shared``), or one model (K = 1), packed in one float64 record
+# (everything as floats, so that a whole surrogate fits in one flat array that a compiled ODE
+# right-hand side can take as a raw pointer):
 #   header slots REC_CODE correlation code (kriging._CODE), REC_D d, REC_N n, REC_P p (trend
-#   terms), REC_LEN record length, REC_LINEAR extrapolation (1: linear, 0: raw Kriging
-#   predictor), REC_CONTINUATION 1 if a continuation block (d modes, then d slope limits:
-#   Kriging._continuation_codes) ends the record; slot 7 unused (0);
-#   then, from _REC_HEADER: lower (d), inv_range (d), w (d), beta (p), parent (p), var (p),
-#   ut (d, n) row-major, alpha (n).
+#   terms of the highest order of the K), REC_LEN record length, REC_LINEAR extrapolation (1:
+#   linear, 0: raw Kriging predictor), REC_CONTINUATION 1 if a continuation block (per output:
+#   d modes, then d slope limits: Kriging._continuation_codes) ends the record, REC_K K;
+#   then, from _REC_HEADER: lower (d), inv_range (d), w (d), parent (p), var (p), ut (d, n)
+#   row-major, and per output k: beta_k (p; zeros past its own trend's terms), alpha_k (n).
 # w and ut carry the length scales and the correlation's constant: ut[j, i] = w_j u_ij with
 # w_j = c / theta_j, c = sqrt(1/2) (gaussian), 1 (exponential), sqrt(5) (matern52), so that the
 # correlation argument is sum_j (w_j u_j - ut[j, i])^2 (|.| for exponential) with no further
 # scaling. Trend basis: b_0 = 1, b_t = b_parent[t] * c_var[t] (monomials by increasing degree,
-# c = 2u - 1): p multiplies instead of p*d.
-REC_CODE, REC_D, REC_N, REC_P, REC_LEN, REC_LINEAR, REC_CONTINUATION = range(7)
+# c = 2u - 1): p multiplies instead of p*d; a lower order's monomials are the first terms of a
+# higher one's, so the K outputs share one basis. One kernel vector r(x) then serves K outputs
+# (the exp per training point, the dominant cost, is shared).
+REC_CODE, REC_D, REC_N, REC_P, REC_LEN, REC_LINEAR, REC_CONTINUATION, REC_K = range(8)
 _REC_HEADER = 8
 _CORR_SCALE = (math.sqrt(0.5), 1.0, _SQRT5)
 
@@ -53,33 +60,69 @@ def _trend_recursion(exponents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return parent, var
 
 
+def shares_kernel(a: "Kriging", b: "Kriging") -> bool:
+    """True if two fitted models have the same kernel vector r(x) at every x: the same training
+    inputs, input box, correlation and length scales (as :func:`kneesim.surrogate.kriging.fit_shared`
+    makes them), so that one group record can hold both."""
+    return (a.correlation == b.correlation and a.extrapolation == b.extrapolation
+            and np.array_equal(a.X_, b.X_) and np.array_equal(a.lower_, b.lower_)
+            and np.array_equal(a.upper_, b.upper_) and np.array_equal(a.theta_, b.theta_))
+
+
 def pack_kriging(model: "Kriging") -> np.ndarray:
-    """One fitted model as a flat float64 record (layout above); evaluated by
+    """One fitted model as a flat float64 record (layout above, K = 1); evaluated by
     :func:`predict_record`. Needs ``record_scratch_size(record)`` floats of scratch."""
-    model._require_fitted()
-    code = _CODE[model.correlation]
-    n, d = model.X_.shape
-    p = model.beta_.shape[0]
-    if model.exponents_[0].any():
-        raise ValueError("pack_kriging: row 0 of the trend exponents must be the constant term")
-    w = _CORR_SCALE[code] / model.theta_
-    ut = (model._scaled(model.X_) * w).T
-    parent, var = _trend_recursion(model.exponents_)
-    body = [model.lower_, 1.0 / (model.upper_ - model.lower_), w, model.beta_, parent, var, ut.ravel(), model.alpha_]
-    length = _REC_HEADER + sum(b.size for b in body)
-    linear = 1.0 if model.extrapolation == "linear" else 0.0
-    if model.continuation is not None:
-        body += list(model._continuation_codes())
-        length += 2 * d
+    return pack_kriging_group([model])
+
+
+def pack_kriging_group(models) -> np.ndarray:
+    """K fitted models that share one kernel (:func:`shares_kernel`; e.g. from
+    ``kriging.fit_shared``) as one record (layout above); evaluated by
+    :func:`predict_record_into` (output k = models[k]). ValueError if they do not share it."""
+    models = list(models)
+    if not models:
+        raise ValueError("pack_kriging_group: needs at least one fitted model")
+    for m in models:
+        m._require_fitted()
+        if m.exponents_[0].any():
+            raise ValueError("pack_kriging: row 0 of the trend exponents must be the constant term")
+    first = models[0]
+    for k, m in enumerate(models[1:], start=1):
+        if not shares_kernel(first, m):
+            raise ValueError(f"pack_kriging_group: model {k} does not share model 0's kernel (training "
+                             "inputs, box, correlation, length scales and extrapolation must be equal)")
+    code = _CODE[first.correlation]
+    n, d = first.X_.shape
+    exponents = max((m.exponents_ for m in models), key=len)
+    for k, m in enumerate(models):
+        if not np.array_equal(m.exponents_, exponents[: len(m.exponents_)]):
+            raise ValueError(f"pack_kriging_group: model {k}'s trend monomials are not a prefix of the highest order's")
+    p = exponents.shape[0]
+    w = _CORR_SCALE[code] / first.theta_
+    ut = (first._scaled(first.X_) * w).T
+    parent, var = _trend_recursion(exponents)
+    body = [first.lower_, 1.0 / (first.upper_ - first.lower_), w, parent, var, ut.ravel()]
+    for m in models:
+        beta = np.zeros(p)
+        beta[: m.beta_.shape[0]] = m.beta_
+        body += [beta, m.alpha_]
+    continued = [m.continuation is not None for m in models]
+    if any(continued):
+        for m in models:
+            mode_limit = m._continuation_codes() if m.continuation is not None else (np.zeros(d), np.zeros(d))
+            body += list(mode_limit)
+    length = _REC_HEADER + sum(np.asarray(b).size for b in body)
     header = np.zeros(_REC_HEADER)
     header[REC_CODE], header[REC_D], header[REC_N], header[REC_P], header[REC_LEN] = code, d, n, p, length
-    header[REC_LINEAR], header[REC_CONTINUATION] = linear, float(model.continuation is not None)
+    header[REC_LINEAR] = 1.0 if first.extrapolation == "linear" else 0.0
+    header[REC_CONTINUATION], header[REC_K] = float(any(continued)), len(models)
     return np.concatenate([header] + [np.asarray(b, dtype=np.float64).ravel() for b in body])
 
 
 def record_scratch_size(record: np.ndarray) -> int:
-    """Floats of scratch that :func:`predict_record` needs for ``record``: n + 2 p + 4 d."""
-    return int(record[REC_N] + 2 * record[REC_P] + 4 * record[REC_D])
+    """Floats of scratch that :func:`predict_record` / :func:`predict_record_into` need for
+    ``record``: n + 2 p + 4 d + K."""
+    return int(record[REC_N] + 2 * record[REC_P] + 4 * record[REC_D] + record[REC_K])
 
 
 @njit(cache=True, fastmath=_FASTMATH)
@@ -108,16 +151,30 @@ def _argument6(code, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i):
 
 @njit(cache=True, fastmath=_FASTMATH)
 def predict_record(x, rec, scratch):
-    """Prediction (output units) of one packed model (``pack_kriging``) at x (d,) in input units.
+    """Prediction (output units) of a one-model record (``pack_kriging``; of a group record:
+    its output 0) at x (d,) in input units: :func:`predict_record_into` with its out in the
+    last K floats of scratch."""
+    k = int(rec[REC_K])
+    size = scratch.shape[0]
+    out = scratch[size - k : size]
+    predict_record_into(x, rec, scratch[: size - k], out)
+    return out[0]
 
-    rec: the model's record (a slice of a larger array is fine); scratch: >=
-    ``record_scratch_size(rec)`` float64, overwritten. Allocates nothing, so it can run inside a
-    numba cfunc on raw-pointer arrays. Outside the input box a record with linear extrapolation
-    (``rec[REC_LINEAR]``) is continued linearly from the nearest box point along the analytic gradient
-    there, as ``Kriging.predict`` (one evaluation with its gradient instead of a plain one)."""
+
+@njit(cache=True, fastmath=_FASTMATH)
+def predict_record_into(x, rec, scratch, out):
+    """Predictions (output units) of the K models of ``rec`` (``pack_kriging_group``) at x (d,)
+    in input units, written to out (K,).
+
+    rec: the record (a slice of a larger array is fine); scratch: >= n + 2p + 4d float64,
+    overwritten. Allocates nothing, so it can run inside a numba cfunc on raw-pointer arrays.
+    Outside the input box a record with linear extrapolation (``rec[REC_LINEAR]``) is
+    continued linearly from the nearest box point along each model's analytic gradient there,
+    as ``Kriging.predict`` (one evaluation with its gradient per model instead of a plain one)."""
     d = int(rec[REC_D])
     n = int(rec[REC_N])
     p = int(rec[REC_P])
+    n_out = int(rec[REC_K])
     o = _REC_HEADER
     lower, inv_range = rec[o : o + d], rec[o + d : o + 2 * d]
     u = scratch[n + p + d : n + p + 2 * d]
@@ -126,24 +183,26 @@ def predict_record(x, rec, scratch):
         u[j] = (x[j] - lower[j]) * inv_range[j]
         outside = outside or not (0.0 <= u[j] <= 1.0)
     if not outside or rec[REC_LINEAR] == 0.0:
-        return _predict_scaled(u, rec, scratch)
+        _predict_scaled(u, rec, scratch, out)
+        return
     v = scratch[n + p + 2 * d : n + p + 3 * d]
     for j in range(d):
         v[j] = min(max(u[j], 0.0), 1.0)
     grad = scratch[n + p + 3 * d : n + p + 4 * d]
-    value = _predict_scaled_gradient(v, u, rec, scratch, grad)
-    cont = int(rec[REC_LEN]) - 2 * d  # the continuation block, if any, ends the record
-    for j in range(d):
-        if u[j] != v[j]:
-            slope = grad[j]
-            if rec[REC_CONTINUATION] != 0.0:
-                mode, limit = rec[cont + j], rec[cont + d + j]
-                if mode == CONTINUATION_CONSTANT:
-                    slope = 0.0
-                elif mode == CONTINUATION_AT_LEAST:
-                    slope = min(slope, limit) if limit < 0.0 else max(slope, limit)
-            value += slope * (u[j] - v[j])
-    return value
+    for k in range(n_out):
+        value = _predict_scaled_gradient(v, u, rec, scratch, grad, k)
+        cont = int(rec[REC_LEN]) - 2 * d * (n_out - k)  # output k's continuation, if any
+        for j in range(d):
+            if u[j] != v[j]:
+                slope = grad[j]
+                if rec[REC_CONTINUATION] != 0.0:
+                    mode, limit = rec[cont + j], rec[cont + d + j]
+                    if mode == CONTINUATION_CONSTANT:
+                        slope = 0.0
+                    elif mode == CONTINUATION_AT_LEAST:
+                        slope = min(slope, limit) if limit < 0.0 else max(slope, limit)
+                value += slope * (u[j] - v[j])
+        out[k] = value
 
 
 @njit(cache=True, fastmath=_FASTMATH)
@@ -204,8 +263,8 @@ def _correlation_gradient6(code, u, w, ut, alpha, n, grad):
 
 
 @njit(cache=True)
-def _predict_scaled_gradient(u, query, rec, scratch, grad):
-    """The predictor of ``rec`` at u (d,) in unit-box coordinates, and its gradient with respect
+def _predict_scaled_gradient(u, query, rec, scratch, grad, k):
+    """Model k of ``rec`` at u (d,) in unit-box coordinates, and its gradient with respect
     to u written to grad (d,) (analytic, as ``Kriging._predict_unit_gradient``), for the
     linear continuation outside the box: d = 6 in one fused pass (_correlation_gradient6),
     other d in a plain loop. The trend's share of grad[j] is formed only where query[j] !=
@@ -218,10 +277,12 @@ def _predict_scaled_gradient(u, query, rec, scratch, grad):
     o = _REC_HEADER
     w = rec[o + 2 * d : o + 3 * d]
     o += 3 * d
-    beta, parent, var = rec[o : o + p], rec[o + p : o + 2 * p], rec[o + 2 * p : o + 3 * p]
-    o += 3 * p
+    parent, var = rec[o : o + p], rec[o + p : o + 2 * p]
+    o += 2 * p
     ut = rec[o : o + d * n]
-    alpha = rec[o + d * n : o + d * n + n]
+    o += d * n + k * (p + n)
+    beta = rec[o : o + p]
+    alpha = rec[o + p : o + p + n]
     basis = scratch[n : n + p]
     c = scratch[n + p : n + p + d]
     db = scratch[n + p + 4 * d : n + 2 * p + 4 * d]
@@ -275,33 +336,34 @@ def _correlation_gradient_general(code, u, w, ut, alpha, n, d, grad):
 
 
 @njit(cache=True, fastmath=_FASTMATH)
-def _predict_scaled(u, rec, scratch):
-    """The Kriging predictor of record ``rec`` at u (d,) in unit-box coordinates (u is read,
-    not written; scratch[:n + p + d] is overwritten).
+def _predict_scaled(u, rec, scratch, out):
+    """The K Kriging predictors of record ``rec`` at u (d,) in unit-box coordinates, into out
+    (K,) (u is read, not written; scratch[:n + p + d] is overwritten).
 
-    For d = 6 (every kneesim surrogate) one fused pass over the points forms the distance, the
-    exp and the weighted sum, with no s array written and re-read (faster: docs/performance.md);
-    other d accumulate s one input at a time over contiguous rows of ut, then one pass of exp.
-    Both forms vectorise and share _distance_term / _correlation_value / _expneg."""
+    One model with d = 6 (the per-output surrogate): one fused pass over the points forms the
+    distance, the exp and the weighted sum, with no array written and re-read (faster:
+    docs/performance.md). Several models (a group record) or other d: the kernel vector r (n)
+    in one pass into scratch, then one dot product with each model's weights. All forms
+    vectorise and share _distance_term / _correlation_value / _expneg."""
     code = int(rec[REC_CODE])
     d = int(rec[REC_D])
     n = int(rec[REC_N])
     p = int(rec[REC_P])
+    n_out = int(rec[REC_K])
     # Sub-arrays as slices, indexed from 0 by range() counters: with rec[offset + i] numba's
     # negative-index wraparound check stays in the loop and blocks vectorisation.
     o = _REC_HEADER
     w = rec[o + 2 * d : o + 3 * d]  # after lower (d), inv_range (d): used by predict_record
     o += 3 * d
-    beta, parent, var = rec[o : o + p], rec[o + p : o + 2 * p], rec[o + 2 * p : o + 3 * p]
-    o += 3 * p
+    parent, var = rec[o : o + p], rec[o + p : o + 2 * p]
+    o += 2 * p
     ut = rec[o : o + d * n]
-    alpha = rec[o + d * n : o + d * n + n]
-    s = scratch[:n]  # correlation argument (general d only)
+    o += d * n  # then per output: beta (p), alpha (n)
+    s = scratch[:n]  # the kernel vector (groups, general d)
     basis = scratch[n : n + p]
     c = scratch[n + p : n + p + d]  # first the scaled point u, then the centred 2u - 1
     for j in range(d):
         c[j] = u[j]
-    acc = 0.0
     # One loop per correlation code (the branch outside the loops: LLVM did not unswitch it, and
     # with it inside, nothing vectorised); within each branch code is
     # known, so the helpers fold to one formula.
@@ -309,15 +371,31 @@ def _predict_scaled(u, rec, scratch):
         u0, u1, u2, u3, u4, u5 = c[0] * w[0], c[1] * w[1], c[2] * w[2], c[3] * w[3], c[4] * w[4], c[5] * w[5]
         r0, r1, r2 = ut[0:n], ut[n : 2 * n], ut[2 * n : 3 * n]
         r3, r4, r5 = ut[3 * n : 4 * n], ut[4 * n : 5 * n], ut[5 * n : 6 * n]
+        if n_out == 1:
+            alpha = rec[o + p : o + p + n]
+            acc = 0.0
+            if code == 0:
+                for i in range(n):
+                    acc += alpha[i] * _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+            elif code == 1:
+                for i in range(n):
+                    acc += alpha[i] * _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+            else:
+                for i in range(n):
+                    acc += alpha[i] * _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+            for j in range(d):
+                c[j] = 2.0 * c[j] - 1.0
+            out[0] = acc + _trend_value(c, rec[o : o + p], parent, var, basis)
+            return
         if code == 0:
             for i in range(n):
-                acc += alpha[i] * _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+                s[i] = _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
         elif code == 1:
             for i in range(n):
-                acc += alpha[i] * _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+                s[i] = _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
         else:
             for i in range(n):
-                acc += alpha[i] * _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+                s[i] = _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
     else:
         for i in range(n):
             s[i] = 0.0
@@ -332,13 +410,25 @@ def _predict_scaled(u, rec, scratch):
                     s[i] += _distance_term(0, uw - row[i])
         if code == 2:
             for i in range(n):
-                acc += alpha[i] * _correlation_value(2, s[i])
+                s[i] = _correlation_value(2, s[i])
         else:
             for i in range(n):
-                acc += alpha[i] * _correlation_value(0, s[i])
+                s[i] = _correlation_value(0, s[i])
     for j in range(d):
         c[j] = 2.0 * c[j] - 1.0
-    return acc + _trend_value(c, beta, parent, var, basis)
+    for k in range(n_out):
+        beta = rec[o : o + p]
+        alpha = rec[o + p : o + p + n]
+        acc = 0.0
+        for i in range(n):
+            acc += alpha[i] * s[i]
+        if k == 0:
+            out[0] = acc + _trend_value(c, beta, parent, var, basis)
+        else:  # the basis is the one output 0's _trend_value wrote
+            for m in range(p):
+                acc += beta[m] * basis[m]
+            out[k] = acc
+        o += p + n
 
 
 @njit(cache=True, fastmath=_FASTMATH)
