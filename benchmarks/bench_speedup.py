@@ -2,46 +2,105 @@
 run, same solver and settings (the study's speed-up; the seed: 17 min vs < 20 s, 51x).
 
 Usage:
-    python benchmarks/bench_speedup.py --model results/surrogate_model [--repeats 3]
+    python benchmarks/bench_speedup.py --model results/surrogate_model [--model results-dm/surrogate_model]
+                                       [--repeats 3] [--solvers radau5,Radau]
 
 ``--model`` is a surrogate built by ``kneesim reproduce`` or ``kneesim build-surrogate``; the EF
-model is rebuilt from the contact recipe recorded in it. Prints, per solver, the median CPU
-seconds of each simulation (integration and output recording; one-time JIT/cache set-up and the
-static start reported separately), contact evaluations, and the ratio.
+model is rebuilt from the contact recipe recorded in it, so a model of a real implant (e.g. the
+DM pair, built with ``--axes=-x,+y,-z --units m --seat``) benchmarks that implant: give
+``--model`` once per implant. Prints, per model and solver, the median CPU seconds of each
+simulation (integration and output recording; one-time JIT/cache set-up and the static start
+reported separately), contact evaluations, steps, and the ratio; for the compiled solver
+(radau5) also the surrogate's cost per contact evaluation, split into the Kriging pipeline
+(``surrogate_loads_packed`` timed directly in a compiled loop over the poses of the
+surrogate run, best of several rounds, times the run's evaluations) and the rest
+(integrator arithmetic, right-hand side, output recording and Python between chunks:
+the measured CPU minus the Kriging share).
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import time
 from pathlib import Path
 
+import numpy as np
+from numba import njit
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", type=Path, required=True, help="surrogate model folder")
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--solvers", default="radau5,Radau", help="comma-separated simulate() solvers")
-    args = ap.parse_args()
+from kneesim.surrogate.compiled import surrogate_loads_packed
 
+
+@njit  # not cached: it inlines kneesim code whose changes numba's cache would not see
+def _loop_packed(poses, data, reps):
+    """reps calls of surrogate_loads_packed cycling through poses (m, 6), as the compiled
+    right-hand side makes them; returns a checksum (so that nothing is optimised away)."""
+    out = np.empty(6)
+    acc = 0.0
+    for r in range(reps):
+        surrogate_loads_packed(poses[r % poses.shape[0]], data, out)
+        acc += out[1]
+    return acc
+
+
+def kriging_call_s(surrogate, poses, reps: int = 20000, rounds: int = 7) -> float:
+    """Best-of-``rounds`` CPU seconds of one ``surrogate_loads_packed`` call at ``poses``."""
+    _, data = surrogate.compiled_contact()
+    poses = np.ascontiguousarray(poses, dtype=np.float64)
+    _loop_packed(poses, data, 10)
+    times = []
+    for _ in range(rounds):
+        c0 = time.process_time()
+        _loop_packed(poses, data, reps)
+        times.append((time.process_time() - c0) / reps)
+    return min(times)
+
+
+def bench_model(path: Path, solvers, repeats: int) -> None:
     from kneesim.contact.spec import ContactSpec, build_contact_model
     from kneesim.dynamics.simulate import simulate
     from kneesim.surrogate.model import load_surrogate
 
-    surrogate = load_surrogate(args.model)
+    surrogate = load_surrogate(path)
     if not surrogate.meta.get("contact"):
-        raise SystemExit(f"{args.model}: the model records no EF contact recipe")
-    ef = build_contact_model(ContactSpec.from_dict(surrogate.meta["contact"]))
-    print(f"{'solver':8s} {'model':10s} {'cpu s (median)':>15s} {'setup s':>8s} {'static s':>9s} {'contact evals':>14s}")
-    for solver in args.solvers.split(","):
-        med = {}
+        raise SystemExit(f"{path}: the model records no EF contact recipe")
+    spec = ContactSpec.from_dict(surrogate.meta["contact"])
+    ef = build_contact_model(spec)
+    implant = "built-in" if spec.implant.kind == "builtin" else Path(spec.implant.femoral).name
+    sharing = surrogate.meta.get("build_settings", {}).get("kernel_sharing", "none")
+    print(f"\n# {path} ({implant}; kernel_sharing {sharing})")
+    print(f"{'solver':8s} {'model':10s} {'cpu s (median)':>15s} {'setup s':>8s} {'static s':>9s} "
+          f"{'contact evals':>14s} {'steps':>6s}")
+    for solver in solvers:
+        med, last = {}, {}
         for name, model in (("EF", ef), ("surrogate", surrogate)):
-            runs = [simulate(model, solver=solver, progress=False) for _ in range(args.repeats)]
+            runs = [simulate(model, solver=solver, progress=False) for _ in range(repeats)]
             med[name] = statistics.median(r.cpu_s for r in runs)
-            r = runs[-1]
+            r = last[name] = runs[-1]
             print(f"{solver:8s} {name:10s} {med[name]:15.4f} {r.settings['setup_cpu_s']:8.3f} "
-                  f"{r.settings['equilibrium_cpu_s']:9.4f} {r.rhs_evaluations:14d}")
+                  f"{r.settings['equilibrium_cpu_s']:9.4f} {r.rhs_evaluations:14d} {r.settings['n_steps']:6d}")
         print(f"{solver:8s} speed-up EF / surrogate = {med['EF'] / med['surrogate']:.1f}x (seed: 51x)")
+        if solver == "radau5":
+            r = last["surrogate"]
+            evals = r.rhs_evaluations
+            call = kriging_call_s(surrogate, r.pose)
+            total = med["surrogate"]
+            integ = r.settings.get("integrator_cpu_s", float("nan"))
+            print(f"{solver:8s} surrogate per evaluation: {total / evals * 1e6:.2f} us = Kriging pipeline "
+                  f"{call * 1e6:.2f} us ({100 * call * evals / total:.0f} %) + integrator, rhs, recording and "
+                  f"Python {(total - call * evals) / evals * 1e6:.2f} us; of the run's CPU, "
+                  f"{integ:.4f} s inside the integrator, {total - integ:.4f} s recording + Python")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", type=Path, required=True, action="append",
+                    help="surrogate model folder (repeat for several implants)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--solvers", default="radau5,Radau", help="comma-separated simulate() solvers")
+    args = ap.parse_args()
+    for path in args.model:
+        bench_model(path, args.solvers.split(","), args.repeats)
 
 
 if __name__ == "__main__":
