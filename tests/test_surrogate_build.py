@@ -108,6 +108,40 @@ def test_fit_only_settings_reuse_every_static_analysis(built, baseline, tmp_path
                         executor=SerialExecutor(), progress=False)
 
 
+def test_kernel_sharing_shares_one_kernel_per_stage_and_none_gives_per_output_fits(built, baseline, tmp_path):
+    import shutil
+
+    from kneesim.surrogate.build import SHARED_GROUPS
+    from kneesim.surrogate.compiled import P_FORWARD, P_LOADS, P_REF, pack_surrogate
+
+    out, model, report = built
+    assert SMALL.kernel_sharing == "stage"  # the default
+    shutil.copy(out / STORE_NAME, tmp_path / STORE_NAME)
+    alone, rep = build_surrogate(baseline, MODEL, tmp_path, BuildSettings(**{**SMALL.to_dict(), "kernel_sharing": "none"}),
+                                 executor=SerialExecutor(), progress=False)
+    assert rep["n_resumed_from_store"] == rep["n_static_analyses"]  # a fit-only setting
+    for m, records in ((model, [1, 1, 1]), (alone, [2, 4, 2])):
+        data = pack_surrogate(m)
+        assert [int(data[int(data[slot])]) for slot in (P_FORWARD, P_LOADS, P_REF)] == records
+    kriging = {**model.forward, **model.inverse}
+    for group in SHARED_GROUPS:
+        first = kriging[group[0]]
+        for name in group:
+            np.testing.assert_array_equal(kriging[name].theta_, first.theta_)
+            assert kriging[name].correlation == first.correlation
+            assert report["chosen"][name]["shared_with"] == list(group)
+            assert {"shared_trend", "trend"} <= set(report["cv_table"][name][0])
+    separate = {**alone.forward, **alone.inverse}
+    assert not np.array_equal(separate["Fx"].theta_, separate["Fz"].theta_)
+    assert "shared_with" not in rep["chosen"]["Fx"]
+    # both surrogates reproduce the training set's loads closely (shared: one kernel per stage)
+    poses, loads = model.training["poses"], model.training["loads"]
+    widths = loads.max(axis=0) - loads.min(axis=0)
+    for m in (model, alone):
+        got = np.array([m.loads(p) for p in poses])
+        assert np.all(np.abs(got - loads).max(axis=0) < 0.02 * widths)
+
+
 def test_held_out_static_analyses_agree_with_surrogate(built):
     out, model, report = built
     rng = np.random.default_rng(1)
@@ -244,5 +278,7 @@ def test_bad_settings_are_rejected():
         BuildSettings(n_candidates=10, n_initial=20)
     with pytest.raises(ValueError, match="correlation"):
         BuildSettings(correlations=("cubic",))
+    with pytest.raises(ValueError, match="kernel_sharing must be one of"):
+        BuildSettings(kernel_sharing="all")
     assert BuildSettings.from_dict(SMALL.to_dict()) == SMALL
     assert BuildSettings(static={"tol_fy_n": 0.1}).static == StaticSettings(tol_fy_n=0.1)
