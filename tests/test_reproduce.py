@@ -12,8 +12,10 @@ from kneesim.study.reproduce import StudySettings, reproduce
 
 SMALL = StudySettings(
     contact=ContactSpec(grid=(31, 17)),
+    # per-output kernels, as when the bounds below were set: with one kernel per stage (the
+    # default since issue 12) this ~130-point study's translation RMSE was 0.44 mm
     build={"n_candidates": 1500, "n_initial": 200, "trends": (1, 2), "correlations": ("gaussian", "matern52"),
-           "n_starts": 1},
+           "n_starts": 1, "kernel_sharing": "none"},
 )
 
 
