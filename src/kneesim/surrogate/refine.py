@@ -176,22 +176,58 @@ def _fit_task(X, y, options: dict) -> dict:
     return Kriging(**options).fit(X, y).to_dict()
 
 
-def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor) -> dict:
+def _group_task(X, Y, options: dict, shared: dict) -> list:
+    """Worker task: the outputs Y (n, K) of one kernel-sharing group refitted together
+    (:func:`kneesim.surrogate.kriging.fit_shared`); their to_dict()s."""
+    from kneesim.surrogate.kriging import fit_shared
+
+    models, _ = fit_shared(X, Y, **shared, **options)
+    return [m.to_dict() for m in models]
+
+
+def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor, chosen: dict) -> dict:
     """{name: Kriging} refitted on ``jobs`` {name: (X, y, options)} with each ``old`` model's
-    trend and correlation (and, for refit "fixed", its physical length scales)."""
+    trend and correlation (and, for refit "fixed", its physical length scales). Outputs the
+    build fitted with one shared kernel (``chosen[name]["shared_with"]``) are refitted together
+    again ("optimise"), or keep their common length scales ("fixed"), so they still share it."""
     from kneesim.surrogate.kriging import Kriging
 
+    groups = []
+    if settings.refit == "optimise":
+        for name in jobs:
+            g = tuple((chosen.get(name) or {}).get("shared_with") or ())
+            if len(g) > 1 and all(n in jobs for n in g) and g not in groups:
+                groups.append(g)
+    grouped = {n for g in groups for n in g}
+    group_tasks = {}
+    for g in groups:
+        X = jobs[g[0]][0]
+        Y = np.column_stack([jobs[n][1] for n in g])
+        options = {**kw, **{k: v for k, v in jobs[g[0]][2].items() if k != "continuation"}}
+        shared = {"trend": int(chosen[g[0]].get("shared_trend", old[g[0]].trend)), "correlation": old[g[0]].correlation,
+                  "trends": sorted({old[n].trend for n in g} | {int(chosen[g[0]].get("shared_trend", old[g[0]].trend))}),
+                  "continuations": [jobs[n][2].get("continuation") for n in g]}
+        group_tasks[g] = (X, Y, options, shared)
     tasks = {}
     for name, (X, y, options) in jobs.items():
+        if name in grouped:
+            continue
         o = {"trend": old[name].trend, "correlation": old[name].correlation, **kw, **options}
         if settings.refit == "fixed":  # the same physical length scales in the new box
             lower, upper = options["bounds"]
             o["theta"] = old[name].theta_ * (old[name].upper_ - old[name].lower_) / (np.asarray(upper) - np.asarray(lower))
         tasks[name] = (X, y, o)
     if executor is None:
-        return {name: Kriging.from_dict(_fit_task(*t)) for name, t in tasks.items()}
-    futs = {name: executor.submit(_fit_task, *t) for name, t in tasks.items()}
-    return {name: Kriging.from_dict(f.result()) for name, f in futs.items()}  # submission order: deterministic
+        out = {name: Kriging.from_dict(_fit_task(*t)) for name, t in tasks.items()}
+        done = {g: _group_task(*t) for g, t in group_tasks.items()}
+    else:
+        futs = {name: executor.submit(_fit_task, *t) for name, t in tasks.items()}
+        gfuts = {g: executor.submit(_group_task, *t) for g, t in group_tasks.items()}
+        out = {name: Kriging.from_dict(f.result()) for name, f in futs.items()}  # submission order: deterministic
+        done = {g: f.result() for g, f in gfuts.items()}
+    for g, dicts in done.items():
+        out.update({n: Kriging.from_dict(d) for n, d in zip(g, dicts)})
+    return {name: out[name] for name in jobs}
 
 
 def _refit(model, training: dict, space, settings: RefineSettings, kw: dict, extra_meta: dict, executor=None):
@@ -200,9 +236,10 @@ def _refit(model, training: dict, space, settings: RefineSettings, kw: dict, ext
     from kneesim.surrogate.model import SurrogateContactModel, load_ratio_box, reduce_poses
 
     inv_jobs = {n: j for n, j in _inverse_jobs(training, space).items() if n in model.inverse}
-    inverse = _fit_all(inv_jobs, model.inverse, settings, kw, executor)
+    chosen = model.meta.get("chosen") or {}
+    inverse = _fit_all(inv_jobs, model.inverse, settings, kw, executor, chosen)
     reduced = reduce_poses(training["poses"], inverse, model.reference_load)
-    forward = _fit_all(_forward_jobs(reduced, training["loads"], space), model.forward, settings, kw, executor)
+    forward = _fit_all(_forward_jobs(reduced, training["loads"], space), model.forward, settings, kw, executor, chosen)
     ratios = None if model.load_ratio_box is None else load_ratio_box(
         training["loads"], model.meta["build_settings"].get("load_ratio_pad") or 0.0)
     meta = {**model.meta, **extra_meta}
