@@ -53,7 +53,11 @@ class StudySettings:
 
     def stage_key(self, stage: str) -> str:
         """A hash of the settings a stage depends on (later stages depend on earlier ones)."""
+        from kneesim.surrogate.build import BuildSettings
+
         d = self.to_dict()
+        # the build as it resolves (defaults filled in): a changed default rebuilds, not reuses
+        d["build"] = BuildSettings(**self.build).to_dict()
         parts = {"ef_simulation": ["contact", "profile_csv", "restraint", "cycles", "simulation"]}
         parts["surrogate_build"] = parts["ef_simulation"] + ["build"]
         parts["surrogate_simulation"] = parts["surrogate_build"]
