@@ -69,6 +69,7 @@ MAX_TRAINING_POINTS = 10_000
 _NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
                        "fit_initial_forward", "refine", "kernel_sharing")
 METHODS = ("refined", "seed")
+TUBE_STORE = "tube_store.jsonl"
 KERNEL_SHARING = ("none", "stage")
 # With kernel_sharing="stage", the outputs of one stage of the load pipeline that share one
 # kernel (kriging.fit_shared): one kernel vector per stage and call instead of one per output.
@@ -493,9 +494,12 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     if runs and settings.refine.rounds > 0:
         from kneesim.surrogate.executors import resolve_model
 
+        tube = _tube(baselines, contact, space, settings, out_dir, executor, fingerprint, progress)
         model, refinement = refine_surrogate(model, resolve_model(contact), list(runs), space, settings.refine,
                                              out_dir, kw, runs_key=_runs_key(runs), progress=progress,
-                                             baselines=baselines, executor=executor)
+                                             baselines=baselines, executor=executor, tube=tube)
+        refinement["n_tube_analyses"] = int(len(tube["all"]))
+        refinement["n_tube_failed"] = int(sum(not r.ok for r in tube["all"]))
     elif settings.refine.rounds == 0:
         refinement["stop"] = "not asked (rounds = 0: the study's pipeline)"
     save_surrogate(model, out_dir)
@@ -521,6 +525,24 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     tmp.write_text(json.dumps(report, indent=1, allow_nan=True))
     os.replace(tmp, out_dir / REPORT_NAME)
     return model, report
+
+
+def _tube(baselines, contact, space, settings: BuildSettings, out_dir: Path, executor, fingerprint: str,
+          progress: bool) -> dict:
+    """The refinement's tube of static analyses around the baselines (``refine.tube_*``), run
+    on ``executor`` into their own resumable store (``OUT/tube_store.jsonl``, fingerprinted by
+    the build and the tube's inputs): {"poses", "ef" (loads)} of the solved ones, "all" results."""
+    from kneesim.surrogate.refine import tube_inputs
+
+    inputs, guesses = tube_inputs(baselines, space, settings.refine)
+    key = hashlib.sha256((fingerprint + hashlib.sha256(inputs.tobytes()).hexdigest()).encode()).hexdigest()
+    with StaticStore(out_dir / TUBE_STORE, key) as store:
+        results = run_static_batch(contact, inputs, np.arange(len(inputs)), store, executor, guesses=guesses,
+                                   stage="tube", settings=settings.static, chunk_size=settings.chunk_size,
+                                   progress=progress, desc="static analyses (tube around the baseline)")
+    ok = [results[i] for i in range(len(inputs)) if results[i].ok]
+    return {"poses": np.array([r.pose for r in ok]).reshape(-1, 6), "ef": np.array([r.loads for r in ok]).reshape(-1, 6),
+            "all": list(results.values())}
 
 
 def _runs_key(runs) -> str:

@@ -60,7 +60,13 @@ class RefineSettings:
     """rounds: infill rounds at most (0: no refinement, the study's pipeline). baseline_states:
     states of each EF baseline run added to the training data first (evenly spread over its
     rows; their EF loads are the baseline's own, no evaluation needed): the tube around the EF
-    trajectory, where the surrogate's simulation starts and, if it is right, stays. samples_per_run:
+    trajectory, where the surrogate's simulation starts and, if it is right, stays. tube_states,
+    tube_per_state, tube_width: the tube around it - at ``tube_states`` baseline states,
+    ``tube_per_state`` static analyses each at sample inputs ``(Fy, Tx, xt, zt, yr)`` offset
+    from the state's by up to ``tube_width`` x each one's baseline range (Fy: x its own value;
+    zr, the prescribed flexion, kept), started from the state's own (yt, xr): how the contact
+    answers a motion that leaves the EF path, which is what a simulation with the surrogate
+    needs first (0: no tube). samples_per_run:
     states of each surrogate run evaluated with EF per round (evenly spread over its rows).
     tolerance: stop when every load's EF-check RMSE is below this fraction of the seed's RMSE
     bound (3 N, 110 N·mm). min_axial_n: states whose EF axial load is below this (N) are not
@@ -72,6 +78,9 @@ class RefineSettings:
 
     rounds: int = 3
     baseline_states: int = 100
+    tube_states: int = 60
+    tube_per_state: int = 6
+    tube_width: float = 0.1
     samples_per_run: int = 100
     tolerance: float = 0.5
     min_axial_n: float = 5.0
@@ -83,6 +92,12 @@ class RefineSettings:
             raise ValueError(f"RefineSettings: rounds must be an integer >= 0, got {self.rounds!r}")
         if int(self.baseline_states) != self.baseline_states or self.baseline_states < 0:
             raise ValueError(f"RefineSettings: baseline_states must be an integer >= 0, got {self.baseline_states!r}")
+        for name in ("tube_states", "tube_per_state"):
+            v = getattr(self, name)
+            if int(v) != v or v < 0:
+                raise ValueError(f"RefineSettings: {name} must be an integer >= 0, got {v!r}")
+        if not (np.isfinite(self.tube_width) and self.tube_width > 0):
+            raise ValueError(f"RefineSettings: tube_width must be > 0, got {self.tube_width!r}")
         if int(self.samples_per_run) != self.samples_per_run or self.samples_per_run < 2:
             raise ValueError(f"RefineSettings: samples_per_run must be an integer >= 2, got {self.samples_per_run!r}")
         if not (np.isfinite(self.tolerance) and self.tolerance > 0):
@@ -109,6 +124,33 @@ def ef_check(surrogate, ef_model, poses) -> dict:
     sur = np.array([surrogate.loads(p) for p in P]).reshape(-1, 6)
     check = {"poses": P, "ef": ef, "surrogate": sur, "sd": surrogate.load_sd(P, sur)}
     return {**check, "stats": _check_stats(check)}
+
+
+def tube_inputs(baselines, space, settings: RefineSettings) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs (m, 6) [Fy N, Tx N·mm, xt mm, zt mm, yr deg, zr deg], guesses (m, 2) [yt mm, xr
+    deg]) of the tube's static analyses (see :class:`RefineSettings`): offsets by a
+    Hammersley design in [-1, 1]^5 (deterministic), per baseline state."""
+    from kneesim.surrogate.hammersley import hammersley
+
+    if not (settings.tube_states and settings.tube_per_state):
+        return np.empty((0, 6)), np.empty((0, 2))
+    lo, hi = space.range_of(SAMPLE_NAMES)
+    width = settings.tube_width * (hi - lo)
+    inputs, guesses = [], []
+    u = 2.0 * hammersley(settings.tube_per_state * settings.tube_states * len(baselines), 5, nested=True) - 1.0
+    k = 0
+    for b in baselines:
+        for r in _rows(len(b.pose), settings.tube_states):
+            P, L = b.pose[r], b.loads[r]
+            base = np.array([L[1], L[3], P[0], P[2], P[4], P[5]])
+            for _ in range(settings.tube_per_state):
+                x = base.copy()
+                x[0] = max(L[1] * (1.0 + settings.tube_width * u[k, 0]), settings.min_axial_n)
+                x[1:5] += width[1:5] * u[k, 1:5]
+                inputs.append(x)
+                guesses.append((P[1], P[3]))
+                k += 1
+    return np.array(inputs).reshape(-1, 6), np.array(guesses).reshape(-1, 2)
 
 
 def _ef_loads(ef_model, poses) -> np.ndarray:
@@ -288,14 +330,16 @@ def _calibration(checks: list) -> dict:
 
 
 def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSettings, out_dir, kw: dict,
-                     runs_key: str = "", progress: bool = True, baselines=(), executor=None):
+                     runs_key: str = "", progress: bool = True, baselines=(), executor=None, tube=None):
     """Refine ``model`` (a :class:`kneesim.surrogate.model.SurrogateContactModel`) at the states of
     its own simulations of ``runs`` (keyword arguments of :func:`kneesim.dynamics.simulate.simulate`,
     e.g. the baseline's profile and restraint) against ``ef_model`` (module docstring).
     space: the build's :class:`~kneesim.surrogate.design_space.DesignSpace`; kw: Kriging keywords
     (n_starts, seed, nugget); runs_key: a string identifying ``runs`` for the resume store;
     baselines: the EF baseline results (SimulationResult) whose states are added first;
-    executor: where the refits run (None: in this process).
+    executor: where the refits run (None: in this process); tube: the tube's solved static
+    analyses as {"poses" (m, 6), "ef" (m, 6) loads} (:func:`tube_inputs`), added with the
+    baseline states.
     Returns (refined model, report dict: per round the EF check's statistics, points added,
     notes of each run)."""
     from tqdm.auto import tqdm
@@ -312,11 +356,17 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     model.meta = base_meta
     rounds, checks, t0 = [], [], time.perf_counter()
     n_base = 0
+    n_tube = 0
     if settings.baseline_states and len(baselines):
         P = np.concatenate([b.pose[_rows(len(b.pose), settings.baseline_states)] for b in baselines])
         L = np.concatenate([b.loads[_rows(len(b.pose), settings.baseline_states)] for b in baselines])
         training = _append(training, _new_points({"poses": P, "ef": L}, settings, space))
         n_base = int(len(training["poses"]) - len(model.training["poses"]))
+    if tube is not None and len(tube["poses"]):
+        n0 = len(training["poses"])
+        training = _append(training, _new_points(tube, settings, space))
+        n_tube = int(len(training["poses"]) - n0)
+    if n_base or n_tube:
         model = _refit(model, training, space, settings, kw, {}, executor)
     bar = tqdm(total=settings.rounds, desc="refinement (surrogate runs, EF checks)", disable=not progress,
                unit="round")
@@ -356,6 +406,7 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         bar.update(1)
     bar.close()
     report = {"settings": settings.to_dict(), "rounds": rounds, "stop": stop_reason, "n_baseline_states_added": n_base,
+              "n_tube_points_added": n_tube,
               "n_training_after": int(len(training["poses"])), "refine_s": time.perf_counter() - t0,
               "sd_calibration": model.sd_calibration}
     return model, report
