@@ -280,5 +280,6 @@ def _refinement_summary(refinement: dict | None) -> dict | None:
 
 def _implant_label(spec: ImplantSpec) -> str:
     if spec.kind == "builtin":
-        return "built-in parametric CR implant"
+        name = (spec.params or {}).get("name")
+        return "built-in parametric CR implant" if name in (None, "builtin-cr") else f"built-in parametric {name} variant"
     return f"{Path(spec.femoral).name} on {Path(spec.insert).name}"
