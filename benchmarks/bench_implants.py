@@ -1,0 +1,88 @@
+"""Benchmark: the default study (`kneesim reproduce`) on every implant family member (issue 10).
+
+Usage:
+    python benchmarks/bench_implants.py [--out DIR] [--implants builtin,dm,ultracongruent,flat,medial-pivot]
+                                        [--method refined|seed] [--workers 2]
+
+For each implant: ``reproduce`` into OUT/<implant> (finished stages are reused: delete a folder
+for a fresh timing), then one table row: the 24 seed figures as error / bound (< 1 meets it),
+how many are met, the build's wall time, EF and surrogate cycle CPU and the speed-up (timed in
+the same run, same solver), and the EF check at the surrogate's own states. Writes
+OUT/implants.json and prints a Markdown table. DM needs ../shared/data/grand_challenge_dm/.
+Timings on a shared 2-core machine move with the other jobs on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+DM = Path(__file__).resolve().parents[2] / "shared" / "data" / "grand_challenge_dm"
+
+
+def _settings(name: str, method: str):
+    from kneesim.contact.spec import ContactSpec, ImplantSpec
+    from kneesim.geometry.parametric import VARIANTS
+    from kneesim.study.reproduce import StudySettings
+
+    build = {"refine": {"rounds": 0}} if method == "seed" else {}
+    if name == "builtin":
+        implant = ImplantSpec()
+    elif name == "dm":
+        implant = ImplantSpec(kind="files", femoral=str(DM / "femoral_component_contact.stl"),
+                              insert=str(DM / "tibial_insert_contact.stl"), units="m", seat=True, axes="-x,+y,-z")
+    else:
+        implant = ImplantSpec(params=dict(VARIANTS[name]))
+    return StudySettings(contact=ContactSpec(implant=implant), build=build)
+
+
+def _row(name: str, report: dict) -> dict:
+    from kneesim.study.bounds import SEED_BOUNDS, kind_of
+
+    ratios = {}
+    for metric in ("rmse", "mae"):
+        for col, v in report[metric].items():
+            k = kind_of(col)
+            if k in SEED_BOUNDS[metric]:
+                ratios[f"{metric}:{col}"] = v / SEED_BOUNDS[metric][k]
+    check = report.get("ef_check_at_surrogate_states") or {}
+    return {"implant": name, "ratios": ratios, "met": sum(r < 1 for r in ratios.values()), "of": len(ratios),
+            "all_met": report["seed_bounds"]["check"]["all_met"], "build_s": report["cpu_s"]["surrogate_build"],
+            "ef_cycle_s": report["cpu_s"]["ef_simulation"], "surrogate_cycle_s": report["cpu_s"]["surrogate_simulation"],
+            "speedup": report["speedup"], "complete": report["surrogate_simulation"]["complete"],
+            "n_training": report.get("n_training"),
+            "ef_check_rmse": {n: s["rmse"] for n, s in (check.get("per_load") or {}).items()},
+            "ef_check_within_2sd": check.get("within_2sd_all")}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("results-implants"))
+    ap.add_argument("--implants", default="builtin,dm,ultracongruent,flat,medial-pivot")
+    ap.add_argument("--method", choices=("refined", "seed"), default="refined")
+    ap.add_argument("--workers", type=int, default=None)
+    args = ap.parse_args()
+    from kneesim.study.reproduce import reproduce
+
+    rows = []
+    for name in args.implants.split(","):
+        if name == "dm" and not DM.is_dir():
+            print(f"skipping dm: {DM} not found")
+            continue
+        print(f"== {name}", flush=True)
+        report = reproduce(args.out / name, _settings(name, args.method), workers=args.workers, progress=False)
+        rows.append(_row(name, report))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "implants.json").write_text(json.dumps(rows, indent=1))
+    cols = sorted({c for r in rows for c in r["ratios"]}, key=lambda c: (c.split(":")[0] != "rmse", c))
+    print("\n| implant | met | build s | EF s | surrogate s | speed-up | " + " | ".join(cols) + " |")
+    print("| --- " * (6 + len(cols)) + "|")
+    for r in rows:
+        sp = "-" if r["speedup"] is None else f"{r['speedup']:.0f}x"
+        print(f"| {r['implant']} | {r['met']}/{r['of']} | {r['build_s']:.0f} | {r['ef_cycle_s']:.2f} | "
+              f"{r['surrogate_cycle_s'] * 1e3:.1f} ms | {sp} | " + " | ".join(f"{r['ratios'][c]:.2f}" for c in cols) + " |")
+
+
+if __name__ == "__main__":
+    main()
