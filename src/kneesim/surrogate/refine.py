@@ -21,9 +21,12 @@ surrogate visits" of Eskinazi & Fregly 2015's domain sampling, on the EF model r
    factorisation per model - faster, but on a small build it did not converge: the length
    scales of a box-filling design are too long for the dense tube), and go to 1.
 
-The error estimate's calibration factor per load (``sd_scale``, stored in the model) is the RMS
-of EF-check error / Kriging sd of the last check before the final refit: out-of-sample errors at
-the states that matter, not leave-one-out ones at the training points. The final check, at the
+The model returned is the round's whose check scored best (worst load RMSE / seed bound; a run
+that did not finish scores worst): a refit can make the next run worse. Its error estimate's
+calibration factor per load (``sd_scale``, stored in the model) is the RMS of EF-check error /
+Kriging sd of its own check: out-of-sample errors at the states that matter (its check states
+were not its training points; they lie midway between the baseline states added), not
+leave-one-out ones at the training points. The final check, at the
 states of the final model's own runs, is reported as the independent one (its states were not
 training points).
 
@@ -182,8 +185,16 @@ def _simulate_runs(model, runs: list, progress: bool) -> tuple[list, list]:
     return results, notes
 
 
+def _check_rows(n_rows: int, k: int) -> np.ndarray:
+    """``k`` rows of an n-row run midway between those :func:`_rows` gives the baseline states
+    (the surrogate run follows the baseline closely, so a check at the baseline states' own
+    times would test the training points)."""
+    r = _rows(n_rows, k + 1)
+    return np.unique((r[:-1] + r[1:]) // 2) if len(r) > 1 else r
+
+
 def _state_poses(results: list, k: int) -> np.ndarray:
-    parts = [r.pose[_rows(len(r.pose), k)] for r in results if r is not None and len(r.pose) >= 2]
+    parts = [r.pose[_check_rows(len(r.pose), k)] for r in results if r is not None and len(r.pose) >= 2]
     return np.concatenate(parts) if parts else np.empty((0, 6))
 
 
@@ -354,7 +365,7 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     training["outputs"] = _outputs(training["poses"], training["loads"])
     base_meta = {k: v for k, v in model.meta.items() if k != "sd_scale"}
     model.meta = base_meta
-    rounds, checks, t0 = [], [], time.perf_counter()
+    rounds, checks, t0, best = [], [], time.perf_counter(), None
     n_base = 0
     n_tube = 0
     if settings.baseline_states and len(baselines):
@@ -386,6 +397,9 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         stats = _check_stats({**check, "sd": sd_raw * np.array([model.sd_scale[n] for n in LOAD_NAMES])})
         entry = {"round": k, "runs": notes, "n_states": int(len(poses)), "check": stats}
         rounds.append(entry)
+        score = _score(stats, results)
+        if best is None or score < best[0]:
+            best = (score, k, model, check)
         met = bool(len(poses)) and all(stats[n]["rmse"] < settings.tolerance * SEED_RMSE_BOUND[n] for n in LOAD_NAMES) \
             and all(r is not None and r.status == "ok" for r in results)
         if met:
@@ -405,11 +419,23 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         entry["sd_scale_after"] = scale
         bar.update(1)
     bar.close()
-    report = {"settings": settings.to_dict(), "rounds": rounds, "stop": stop_reason, "n_baseline_states_added": n_base,
+    # The round whose model checked best (a refit can make the next run worse: on DM, round 1's
+    # run was), with its error estimate calibrated on its own check.
+    _, chosen_round, model, check = best
+    model.meta = {**model.meta, "sd_scale": _calibration([check])}
+    report = {"settings": settings.to_dict(), "rounds": rounds, "stop": stop_reason, "chosen_round": chosen_round, "n_baseline_states_added": n_base,
               "n_tube_points_added": n_tube,
-              "n_training_after": int(len(training["poses"])), "refine_s": time.perf_counter() - t0,
+              "n_training_after": int(len(model.training["poses"])), "refine_s": time.perf_counter() - t0,
               "sd_calibration": model.sd_calibration}
     return model, report
+
+
+def _score(stats: dict, results: list) -> float:
+    """A check's worst RMSE / seed bound over the loads (inf for a run that did not finish)."""
+    if not all(r is not None and r.status == "ok" for r in results):
+        return float("inf")
+    vals = [stats[n]["rmse"] / SEED_RMSE_BOUND[n] for n in LOAD_NAMES if stats[n]["rmse"] is not None]
+    return max(vals) if vals else float("inf")
 
 
 def _check_stats(check: dict) -> dict:
