@@ -48,6 +48,53 @@ def test_report_has_the_documented_structure(study):
     assert "| Fy_N |" in md and "study" in md
 
 
+def test_the_ef_check_at_the_surrogate_states_is_what_its_files_say(study):
+    """report.json's EF check is recomputed from ef_check.csv, whose EF loads are the EF model's
+    at the surrogate run's own states; the error estimate brackets most errors (calibrated)."""
+    import csv
+
+    from kneesim.contact.spec import build_contact_model
+    from kneesim.dynamics.run_folder import read_run
+
+    out, report = study
+    check = report["ef_check_at_surrogate_states"]
+    assert (out / "error_estimate.png").stat().st_size > 0
+    rows = list(csv.DictReader(open(out / "ef_check.csv")))
+    sur, _ = read_run(out / "surrogate_simulation", ("ok",))
+    assert len(rows) == check["n_states"] == len(sur.time_s)
+    ef = np.array([[float(r[f"{n}_ef_{u}"]) for n, u in zip(("Fx", "Fy", "Fz", "Tx", "Ty", "Tz"), ("N",) * 3 + ("Nmm",) * 3)]
+                   for r in rows])
+    sd = np.array([[float(r[f"{n}_sd_{u}"]) for n, u in zip(("Fx", "Fy", "Fz", "Tx", "Ty", "Tz"), ("N",) * 3 + ("Nmm",) * 3)]
+                   for r in rows])
+    model = build_contact_model(SMALL.contact)
+    for k in (0, len(rows) // 2, len(rows) - 1):
+        np.testing.assert_allclose(ef[k], model.loads(sur.pose[k]), rtol=1e-6, atol=1e-6)
+    fy = np.array([float(r["Fy_surrogate_N"]) for r in rows])
+    assert check["per_load"]["Fy"]["rmse"] == pytest.approx(np.sqrt(np.mean((ef[:, 1] - fy) ** 2)), rel=1e-6)
+    assert check["sd_calibration"] == "ef-check"
+    assert np.all(sd > 0)
+    assert check["within_2sd_all"] > 0.6  # calibrated on the refinement's own check
+    ref = report["refinement"]
+    assert ref["rounds"] and ref["n_training_after"] == report["n_training"] > report["sampling"]["n_accepted"]
+
+
+def test_cli_method_seed_is_the_studys_pipeline(monkeypatch, tmp_path):
+    import kneesim.study.reproduce as rp
+
+    seen = {}
+
+    def fake(out, settings, **kw):
+        seen["build"] = settings.build
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(rp, "reproduce", fake)
+    assert main(["reproduce", "--out", str(tmp_path / "o"), "--method", "seed"]) == 2
+    assert seen["build"] == {"refine": {"rounds": 0}}
+    assert main(["reproduce", "--out", str(tmp_path / "o"), "--refine-rounds", "5"]) == 2
+    assert seen["build"] == {"refine": {"rounds": 5}}
+    assert main(["reproduce", "--out", str(tmp_path / "o"), "--method", "seed", "--refine-rounds", "2"]) == 2
+
+
 def test_surrogate_tracks_ef_even_in_a_reduced_study(study):
     _, report = study
     rmse, mae = report["rmse"], report["mae"]
