@@ -26,7 +26,7 @@ def _settings(name: str, method: str):
     from kneesim.geometry.parametric import VARIANTS
     from kneesim.study.reproduce import StudySettings
 
-    build = {"refine": {"rounds": 0}} if method == "seed" else {}
+    build = {"refine": {"rounds": 0}, "max_fit_points": None} if method == "seed" else {}
     if name == "builtin":
         implant = ImplantSpec()
     elif name == "dm":

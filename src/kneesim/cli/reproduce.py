@@ -39,7 +39,7 @@ def add_parser(subparsers) -> None:
                         "states the surrogate's own simulation visits, checked by EF there; docs/surrogate.md) "
                         "or 'seed' (the study's pipeline exactly)")
     p.add_argument("--refine-rounds", type=int, default=None,
-                   help="refined method: infill rounds at most (default 3)")
+                   help="refined method: infill rounds at most (default 6; it stops earlier once the EF check meets half the seed bounds)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (e.g. tcp://host:8786)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -62,6 +62,7 @@ def run(args) -> int:
                        "(the seed method has no refinement)")
     if args.method == "seed":
         build["refine"] = {"rounds": 0}
+        build["max_fit_points"] = None
     elif args.refine_rounds is not None:
         build["refine"] = {"rounds": args.refine_rounds}
     settings = StudySettings(

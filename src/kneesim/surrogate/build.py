@@ -67,7 +67,7 @@ MAX_CANDIDATES = 100_000
 MAX_TRAINING_POINTS = 10_000
 # BuildSettings fields that change neither which static analyses run nor their start points.
 _NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
-                       "fit_initial_forward", "refine", "kernel_sharing")
+                       "fit_initial_forward", "refine", "kernel_sharing", "max_fit_points")
 METHODS = ("refined", "seed")
 TUBE_STORE = "tube_store.jsonl"
 KERNEL_SHARING = ("none", "stage")
@@ -104,6 +104,10 @@ class BuildSettings:
     each with its own trend (chosen per output among ``trends`` by LOO), variance and weights;
     (trend, correlation) of the shared fit chosen by the smallest product of the outputs' LOO
     RMSEs. One kernel vector then serves a stage: 3 per load evaluation instead of 8.
+    max_fit_points: at most this many accepted points enter the final fits - those of lowest
+    Hammersley index, a space-filling prefix of the nested design - because a fit costs O(n^3)
+    (a flat-on-flat design kept 1870 of 5000 candidates, and its CV fits ran past 10 minutes
+    on 2 cores); None: all (the study accepted 622).
     chunk_size: static analyses per executor task. workers: local processes when no executor is
     given (None = all cores); does not change the result.
     """
@@ -125,6 +129,7 @@ class BuildSettings:
     load_ratio_pad: float | None = 0.1
     static: StaticSettings = field(default_factory=StaticSettings)
     refine: RefineSettings = field(default_factory=RefineSettings)
+    max_fit_points: int | None = 1200
     kernel_sharing: str = "stage"
     chunk_size: int = 4
     workers: int | None = None
@@ -134,6 +139,8 @@ class BuildSettings:
             object.__setattr__(self, "static", StaticSettings(**self.static))
         if isinstance(self.refine, dict):
             object.__setattr__(self, "refine", RefineSettings(**self.refine))
+        if self.max_fit_points is not None and (int(self.max_fit_points) != self.max_fit_points or self.max_fit_points < 2):
+            raise ValueError(f"BuildSettings.max_fit_points must be an integer >= 2 or None, got {self.max_fit_points!r}")
         object.__setattr__(self, "trends", tuple(int(t) for t in self.trends))
         object.__setattr__(self, "correlations", tuple(str(c) for c in self.correlations))
         if not (1 <= self.n_initial <= self.n_candidates):
@@ -166,11 +173,12 @@ class BuildSettings:
     def for_method(cls, method: str, **fields_) -> "BuildSettings":
         """Settings of a build method: "refined" (the default: the study's pipeline, then
         infill rounds where the surrogate's simulations go) or "seed" (the study's pipeline
-        exactly, no refinement)."""
+        exactly: every accepted point, no refinement)."""
         if method not in METHODS:
             raise ValueError(f"unknown surrogate build method {method!r}; choose from {METHODS}")
-        if method == "seed":
+        if method == "seed":  # every accepted point, no refinement
             fields_["refine"] = {**RefineSettings().to_dict(), **(fields_.get("refine") or {}), "rounds": 0}
+            fields_.setdefault("max_fit_points", None)
         return cls(**fields_)
 
     @classmethod
@@ -458,6 +466,11 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     accepted = [i for i, good in zip(ok_kept, in_rds) if good]
     if len(accepted) < 2:
         raise RuntimeError(f"only {len(accepted)} points accepted after screening; reasons: {_reasons(results)}")
+    n_accepted = len(accepted)
+    if settings.max_fit_points is not None and n_accepted > settings.max_fit_points:
+        # the accepted points of lowest Hammersley index: the nested design's prefix, so still
+        # spread over the box (kept ones are sorted by index already)
+        accepted = sorted(int(i) for i in accepted)[: settings.max_fit_points]
     tr = _training(results, accepted)
     pairs = [(t, c) for c in settings.correlations for t in settings.trends]
     # Inverse models first: their yt, xr give the reference-load pose the forward models use.
@@ -512,7 +525,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         "n_static_analyses": len(all_done), "n_resumed_from_store": n_resumed,
         "n_rejected_rds": int(np.count_nonzero(~in_rds)),
         "n_failed_kept": int(len(kept_idx) - len(ok_kept)),
-        "n_accepted": len(accepted), "n_failed": len(failed),
+        "n_accepted": n_accepted, "n_fitted": len(accepted), "n_failed": len(failed),
         "failed_by_reason": _reasons(all_done),
         "cv_table": cv_table, "chosen": chosen, "refinement": refinement,
         "n_training": int(len(model.training["poses"])),

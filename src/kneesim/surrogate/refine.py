@@ -79,7 +79,7 @@ class RefineSettings:
     are not added (a run that diverged: its far states would only stretch the models' boxes).
     refit: "fixed" (length scales kept, in physical units) or "optimise"."""
 
-    rounds: int = 3
+    rounds: int = 6
     baseline_states: int = 100
     tube_states: int = 60
     tube_per_state: int = 6
