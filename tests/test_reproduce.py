@@ -210,7 +210,9 @@ def test_reduced_study_on_the_real_implant_completes_the_cycle(dm_dir, tmp_path)
     implant = ImplantSpec(kind="files", femoral=str(dm_dir / "femoral_component_contact.stl"),
                           insert=str(dm_dir / "tibial_insert_contact.stl"), units="m", seat=True,
                           axes=DM_AXES)
-    settings = StudySettings(contact=ContactSpec(implant=implant, grid=(31, 17)), build=SMALL.build)
+    # two refinement rounds (the default's six cost ~3 minutes here; the full study: docs)
+    settings = StudySettings(contact=ContactSpec(implant=implant, grid=(31, 17)),
+                             build={**SMALL.build, "refine": {"rounds": 2}})
     report = reproduce(tmp_path, settings, workers=1, progress=False)
     assert report["surrogate_simulation"] == {"status": "ok", "message": "", "complete": True}
     assert report["compared_t_span_s"] == [0.0, 1.0]
