@@ -328,13 +328,12 @@ def _save_store(path: Path, fingerprint: str, rounds: list) -> None:
     os.replace(tmp, path)
 
 
-def _calibration(checks: list) -> dict:
-    """sd_scale per load: RMS of error / raw Kriging sd over ``checks`` (the latest one: the
-    out-of-sample errors of the model just before the refit, at the states its run visited)."""
+def _calibration(check: dict) -> dict:
+    """sd_scale per load: RMS of error / raw Kriging sd over a check of a model (its
+    out-of-sample errors at the states its run visited)."""
     out = {}
     for j, name in enumerate(LOAD_NAMES):
-        z = np.concatenate([(c["ef"][:, j] - c["surrogate"][:, j]) / np.maximum(c["sd_raw"][:, j], 1e-300)
-                            for c in checks])
+        z = (check["ef"][:, j] - check["surrogate"][:, j]) / np.maximum(check["sd_raw"][:, j], 1e-300)
         z = z[np.isfinite(z)]
         out[name] = float(np.sqrt(np.mean(z * z))) if z.size else 1.0
     return out
@@ -365,7 +364,7 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     training["outputs"] = _outputs(training["poses"], training["loads"])
     base_meta = {k: v for k, v in model.meta.items() if k != "sd_scale"}
     model.meta = base_meta
-    rounds, checks, t0, best = [], [], time.perf_counter(), None
+    rounds, t0, best = [], time.perf_counter(), None
     n_base = 0
     n_tube = 0
     if settings.baseline_states and len(baselines):
@@ -400,38 +399,34 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         score = _score(stats, results)
         if best is None or score < best[0]:
             best = (score, k, model, check)
-        met = bool(len(poses)) and all(stats[n]["rmse"] < settings.tolerance * SEED_RMSE_BOUND[n] for n in LOAD_NAMES) \
-            and all(r is not None and r.status == "ok" for r in results)
-        if met:
+        if score < settings.tolerance:
             stop_reason = f"every load's EF-check RMSE below {settings.tolerance} x the seed bound"
             break
         if k == settings.rounds:
             break
-        checks.append(check)
         new = _new_points(check, settings, space)
         entry["n_added"] = int(len(new["poses"]))
         if not len(new["poses"]):
             stop_reason = "no loaded state to add"
             break
         training = _append(training, new)
-        scale = _calibration(checks[-1:])
-        model = _refit(model, training, space, settings, kw, {"sd_scale": scale}, executor)
-        entry["sd_scale_after"] = scale
+        model = _refit(model, training, space, settings, kw, {"sd_scale": _calibration(check)}, executor)
         bar.update(1)
     bar.close()
     # The round whose model checked best (a refit can make the next run worse: on DM, round 1's
     # run was), with its error estimate calibrated on its own check.
     _, chosen_round, model, check = best
-    model.meta = {**model.meta, "sd_scale": _calibration([check])}
-    report = {"settings": settings.to_dict(), "rounds": rounds, "stop": stop_reason, "chosen_round": chosen_round, "n_baseline_states_added": n_base,
-              "n_tube_points_added": n_tube,
+    model.meta = {**model.meta, "sd_scale": _calibration(check)}
+    report = {"settings": settings.to_dict(), "rounds": rounds, "stop": stop_reason, "chosen_round": chosen_round,
+              "n_baseline_states_added": n_base, "n_tube_points_added": n_tube,
               "n_training_after": int(len(model.training["poses"])), "refine_s": time.perf_counter() - t0,
               "sd_calibration": model.sd_calibration}
     return model, report
 
 
 def _score(stats: dict, results: list) -> float:
-    """A check's worst RMSE / seed bound over the loads (inf for a run that did not finish)."""
+    """A check's worst RMSE / seed bound over the loads (inf for a run that did not finish or
+    an empty check); the refinement stops when it is below the tolerance."""
     if not all(r is not None and r.status == "ok" for r in results):
         return float("inf")
     vals = [stats[n]["rmse"] / SEED_RMSE_BOUND[n] for n in LOAD_NAMES if stats[n]["rmse"] is not None]
