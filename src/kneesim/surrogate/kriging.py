@@ -607,25 +607,24 @@ class Kriging:
         """Closed-form leave-one-out residuals y_i - yhat_{-i}(x_i), (n,) in output units, at
         the fitted length scales and nugget (trend re-estimated without point i; Dubrule 1983):
         e_i = alpha_i / P_ii with P = R^-1 - R^-1 F (F^T R^-1 F)^-1 F^T R^-1."""
+        fac, p_diag = self._loo_p_diag()
+        return fac.alpha * self._y_std / p_diag
+
+    def _loo_p_diag(self):
+        """(factorisation, P_ii (n,)) of the closed-form leave-one-out formulas."""
         self._require_fitted()
         fac = self._factorisation()
         with self._blas_limit():
             rinv_diag = np.diag(_cho_inverse(fac.chol))
             lq = scipy.linalg.solve_triangular(fac.chol, fac.q, lower=True, trans=1, check_finite=False)
-        p_diag = rinv_diag - np.einsum("ij,ij->i", lq, lq)
-        return fac.alpha * self._y_std / p_diag
+        return fac, rinv_diag - np.einsum("ij,ij->i", lq, lq)
 
     def loo_sd_scale(self) -> float:
         """RMS of the leave-one-out residuals in units of their own Kriging sd (closed form:
         residual e_i = alpha_i / P_ii, variance sigma2 / P_ii; Dubrule 1983), (-): 1 for a
-        calibrated sd, > 1 where ``predict_sd`` is over-confident. ``predict_sd`` times it is
-        the LOO-calibrated error estimate the surrogate reports (docs/kriging.md)."""
-        self._require_fitted()
-        fac = self._factorisation()
-        with self._blas_limit():
-            rinv_diag = np.diag(_cho_inverse(fac.chol))
-            lq = scipy.linalg.solve_triangular(fac.chol, fac.q, lower=True, trans=1, check_finite=False)
-        p_diag = rinv_diag - np.einsum("ij,ij->i", lq, lq)
+        calibrated sd, > 1 where ``predict_sd`` is over-confident at the training points (the
+        surrogate calibrates on EF checks instead: docs/surrogate.md, "The error estimate")."""
+        fac, p_diag = self._loo_p_diag()
         z = fac.alpha / np.sqrt(np.maximum(p_diag, np.finfo(float).tiny) * fac.sigma2)
         return float(np.sqrt(np.mean(z * z)))
 
