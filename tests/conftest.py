@@ -4,6 +4,7 @@ posterior and z medial, hence ``DM_AXES``), which CI copies beside the clone as
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -17,3 +18,13 @@ def dm_dir() -> Path:
     if not (path / "femoral_component_contact.stl").is_file():
         pytest.skip(f"shared real implant not found at {path} (expected beside the repository)")
     return path
+
+
+def numpy_pipeline_loads(model, poses):
+    """The surrogate's six loads (m, 6) at ``poses`` (m, 6) by the numpy ``Kriging.predict`` of
+    its models, stage by stage: the independent oracle of the packed pipeline."""
+    w = model.reduced_poses(poses)
+    fy, tx = model.forward["Fy"].predict(w), model.forward["Tx"].predict(w)
+    z = np.column_stack([fy, tx, np.asarray(poses)[:, [0, 2, 4, 5]]])
+    return np.column_stack([model.inverse["Fx"].predict(z), fy, model.inverse["Fz"].predict(z), tx,
+                            model.inverse["Ty"].predict(z), model.inverse["Tz"].predict(z)])

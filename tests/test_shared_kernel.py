@@ -4,6 +4,7 @@ its gradient, the shared fit against independent fits, and the compiled group pr
 packed surrogate against numpy ``Kriging.predict`` (the oracle), inside and outside the box."""
 
 import numpy as np
+from conftest import numpy_pipeline_loads
 import pytest
 from scipy.optimize import approx_fprime
 
@@ -159,11 +160,7 @@ def test_packed_surrogate_with_shared_stages_equals_the_numpy_pipeline(shared):
     q = lo - 0.1 * (hi - lo) + 1.2 * (hi - lo) * np.random.default_rng(8).random((150, 6))
     packed = PackedSurrogate(m)
     got = np.array([packed.loads(p) for p in q])
-    w = m.reduced_poses(q)
-    fy, tx = m.forward["Fy"].predict(w), m.forward["Tx"].predict(w)
-    z = np.column_stack([fy, tx, q[:, [0, 2, 4, 5]]])
-    oracle = np.column_stack([m.inverse["Fx"].predict(z), fy, m.inverse["Fz"].predict(z), tx,
-                              m.inverse["Ty"].predict(z), m.inverse["Tz"].predict(z)])
+    oracle = numpy_pipeline_loads(m, q)
     scale = np.abs(oracle).max(axis=0)
     for j in range(6):
         np.testing.assert_allclose(got[:, j], oracle[:, j], rtol=1e-9, atol=1e-10 * scale[j])

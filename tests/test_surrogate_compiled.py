@@ -4,6 +4,7 @@ Kriging predictor: against numpy predict() and np.exp, in-box flag, raw-pointer 
 import ctypes
 
 import numpy as np
+from conftest import numpy_pipeline_loads
 import pytest
 from numba import carray, cfunc, types
 
@@ -195,18 +196,14 @@ def test_packed_loads_follow_the_reference_load_pose(reference_model):
     packed = PackedSurrogate(m)
     got = np.array([packed.loads(q) for q in poses])
     ref = np.array([m.loads(q) for q in poses])
-    # independent numpy evaluation through the reduced poses
-    w = m.reduced_poses(poses)
-    fy, tx = m.forward["Fy"].predict(w), m.forward["Tx"].predict(w)
-    z = np.column_stack([fy, tx, poses[:, [0, 2, 4, 5]]])
-    independent = np.column_stack([m.inverse["Fx"].predict(z), fy, m.inverse["Fz"].predict(z), tx,
-                                   m.inverse["Ty"].predict(z), m.inverse["Tz"].predict(z)])
+    independent = numpy_pipeline_loads(m, poses)  # numpy evaluation through the reduced poses
     scale = np.abs(independent).max(axis=0)
     for j in range(6):
         np.testing.assert_allclose(got[:, j], ref[:, j], rtol=1e-10, atol=1e-12 * scale[j])
         np.testing.assert_allclose(got[:, j], independent[:, j], rtol=1e-9, atol=1e-10 * scale[j])
     assert (packed.query_count, packed.out_of_box_count) == (m.query_count, m.out_of_box_count)
     # the reduced pose really differs from the pose (else this test would not test the reduction)
+    w = m.reduced_poses(poses)
     assert np.abs(w[:, 1] - poses[:, 1]).max() > 0.1 * (HI[1] - LO[1])
 
 
