@@ -38,14 +38,9 @@ def _settings(name: str, method: str):
 
 
 def _row(name: str, report: dict) -> dict:
-    from kneesim.study.bounds import SEED_BOUNDS, kind_of
+    from kneesim.study.bounds import figure_ratios
 
-    ratios = {}
-    for metric in ("rmse", "mae"):
-        for col, v in report[metric].items():
-            k = kind_of(col)
-            if k in SEED_BOUNDS[metric]:
-                ratios[f"{metric}:{col}"] = v / SEED_BOUNDS[metric][k]
+    ratios = figure_ratios(report)
     check = report.get("ef_check_at_surrogate_states") or {}
     return {"implant": name, "ratios": ratios, "met": sum(r < 1 for r in ratios.values()), "of": len(ratios),
             "all_met": report["seed_bounds"]["check"]["all_met"], "build_s": report["cpu_s"]["surrogate_build"],

@@ -225,3 +225,40 @@ def test_reduced_study_on_the_real_implant_completes_the_cycle(dm_dir, tmp_path)
     assert report["rmse"]["Fy_N"] < 30.0
     assert max(report["rmse"][c] for c in ("xt_mm", "yt_mm", "zt_mm")) < 0.5
     assert max(report["rmse"][c] for c in ("xr_deg", "yr_deg")) < 0.6
+
+
+def test_the_fallback_run_reuses_the_study_and_counts_what_went_to_ef(study, tmp_path):
+    """--fallback adds one stage (the others are reused) whose report block counts the queries
+    that went to EF; the fast estimate in the EF check is calibrated by the refinement."""
+    import shutil
+
+    from kneesim.dynamics.run_folder import read_run
+
+    out, first = study
+    copy = tmp_path / "study"
+    shutil.copytree(out, copy)
+    settings = StudySettings(contact=SMALL.contact, build=SMALL.build, fallback_tolerance=0.5)
+    assert settings.stage_key("surrogate_simulation") == SMALL.stage_key("surrogate_simulation")
+    report = reproduce(copy, settings, workers=1, progress=False)
+    assert report["reused_stages"] == ["ef_simulation", "surrogate_build", "surrogate_simulation"]
+    fb = report["fallback"]
+    st = fb["statistics"]
+    assert st["queries"] > 0 and st["fallbacks"] == st["fallbacks_above_tolerance"] + st["fallbacks_outside_box"]
+    assert fb["fallback_fraction"] == pytest.approx(st["fallbacks"] / st["queries"])
+    assert fb["tolerance_N_Nmm"]["Fy"] == 1.5 and fb["tolerance_N_Nmm"]["Tx"] == 55.0
+    run, summary = read_run(copy / "fallback_simulation", ("ok", "diverged"))
+    assert summary["settings"]["contact_model_statistics"] == st
+    assert summary["settings"]["contact_path"] == "python-callback"
+    assert fb["figures_total"] == 24 and 0 <= fb["figures_met"] <= 24
+    fast = report["ef_check_at_surrogate_states"]["fast_estimate"]
+    assert fast["calibrated"] and fast["neighbours"] == 32
+    assert 0 <= fast["states_above_tolerance"] <= report["ef_check_at_surrogate_states"]["n_states"]
+    md = (copy / "report.md").read_text()
+    assert "with the EF fallback" in md and f"{st['fallbacks']} of {st['queries']} queries" in md
+    # without the option there is no fallback block
+    assert first["fallback"] is None
+
+
+def test_cli_refuses_a_non_positive_fallback_factor(tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path / "x"), "--fallback", "0"]) == 2
+    assert "--fallback" in capsys.readouterr().err

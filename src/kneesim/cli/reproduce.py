@@ -40,6 +40,10 @@ def add_parser(subparsers) -> None:
                         "or 'seed' (the study's pipeline exactly)")
     p.add_argument("--refine-rounds", type=int, default=None,
                    help="refined method: infill rounds at most (default 6; it stops earlier once the EF check meets half the seed bounds)")
+    p.add_argument("--fallback", type=float, default=None, metavar="FACTOR",
+                   help="also run the surrogate with the EF fallback: queries whose error estimate exceeds FACTOR x "
+                        "the seed RMSE bound (3 N, 110 N·mm), or outside the training box, go to EF; the report "
+                        "says how many did (default: no fallback run)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (e.g. tcp://host:8786)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -65,12 +69,15 @@ def run(args) -> int:
         build["max_fit_points"] = None
     elif args.refine_rounds is not None:
         build["refine"] = {"rounds": args.refine_rounds}
+    if args.fallback is not None and not args.fallback > 0:
+        raise CliError(f"--fallback {args.fallback}: the factor on the seed RMSE bound must be > 0 (e.g. 1)")
     settings = StudySettings(
         contact=contact_spec_from_args(args),
         profile_csv=str(args.profile.resolve()) if args.profile else None,
         restraint=args.restraint,
         cycles=args.cycles,
         build=build,
+        fallback_tolerance=args.fallback,
     )
     try:
         report = reproduce(args.out, settings, workers=args.workers, scheduler=args.scheduler,
@@ -81,7 +88,9 @@ def run(args) -> int:
     print(json.dumps({"rmse": report["rmse"], "mae": report["mae"], "cpu_s": report["cpu_s"],
                       "speedup": None if report["speedup"] is None else round(report["speedup"], 1),
                       "surrogate_simulation": report["surrogate_simulation"],
-                      "all_seed_bounds_met": check["all_met"]},
+                      "all_seed_bounds_met": check["all_met"],
+                      **({} if report.get("fallback") is None else {"fallback": {
+                          k: report["fallback"][k] for k in ("statistics", "speedup", "figures_met")}})},
                      indent=2))
     print(f"report: {Path(args.out) / 'report.md'}  figure: {Path(args.out) / 'figure1.png'}")
     return 0

@@ -31,7 +31,9 @@ class ContactModel:
       poses through it);
     - :meth:`element_state` with :meth:`compartment_vector`: the per-element state behind the
       loads (pressures, penetrations), for per-compartment outputs and the layer check in one
-      evaluation.
+      evaluation;
+    - :meth:`statistics`: counters of the model's own decisions (e.g. how often a surrogate fell
+      back to EF), which a simulation reports for its run.
     """
 
     __slots__ = ()
@@ -63,6 +65,13 @@ class ContactModel:
         without elements. A state has at least ``loads`` (6,) (equal to :meth:`loads`) and
         ``max_penetration_ratio`` (-); the EF model's is
         :class:`kneesim.contact.ef.ContactState`."""
+        return None
+
+    def statistics(self):
+        """{name: count} of running counters (never decreasing: a caller takes the difference
+        over its own calls) of what the model decided per query, or None for a model that
+        decides nothing. Simulations report the difference over the run
+        (``settings["contact_model_statistics"]``)."""
         return None
 
     def compartment_vector(self, state) -> np.ndarray:

@@ -289,6 +289,7 @@ def simulate(
     contact_model = as_contact_model(contact_model)
     counter = _Counter(contact_model)
     system = _System(counter, profile, machine, restraint)
+    stats0 = contact_model.statistics()
     if initial_state is None:
         q0, static_residual = static_equilibrium(system, guess=contact_model.static_guess())
         y0 = np.concatenate([q0, np.zeros(5)])
@@ -440,6 +441,9 @@ def simulate(
     else:
         settings.update({"n_rhs_calls": int(ode.nfev), "n_jacobians": int(ode.njev),
                          "n_lu": int(getattr(ode, "nlu", 0))})
+    stats1 = contact_model.statistics()
+    if stats1 is not None:  # this run's share of the model's running counters (static start included)
+        settings["contact_model_statistics"] = {k: v - (stats0 or {}).get(k, 0) for k, v in stats1.items()}
     settings.update({
         "n_steps": n_steps,
         "contact_evaluations": dict(counter.counts),

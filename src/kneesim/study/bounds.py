@@ -26,6 +26,19 @@ def kind_of(column: str) -> str:
     raise ValueError(f"no seed bound for column {column!r}")
 
 
+def figure_ratios(errors: dict) -> dict:
+    """{"rmse:<column>" | "mae:<column>": error / the seed bound of its kind (-)} for every
+    compared column with a bound (< 1 meets it): the per-column figures (24 for the six pose and
+    six load columns) that the per-implant tables count."""
+    ratios = {}
+    for metric in ("rmse", "mae"):
+        for col, v in errors[metric].items():
+            k = kind_of(col)
+            if k in SEED_BOUNDS[metric]:
+                ratios[f"{metric}:{col}"] = v / SEED_BOUNDS[metric][k]
+    return ratios
+
+
 def check_against_seed(errors: dict, speedup: float | None, complete: bool = True) -> dict:
     """Per seed figure: the study's bound, this run's worst value, and whether it meets it.
 

@@ -60,7 +60,35 @@ def _ef_check_lines(report: dict) -> list[str]:
         for n in _LOADS:
             s = check["per_load"][n]
             lines.append(f"| {n} | {_fmt(s['rmse'])} | {_fmt(s['max_abs'])} | {100 * s['within_2sd']:.0f} % |")
+        fast = check.get("fast_estimate")
+        if fast:
+            per = fast["per_load"]
+            lines += ["", f"The EF fallback decides on a fast local estimate (the {fast['neighbours']} nearest "
+                          f"training points; calibrated: {'yes' if fast['calibrated'] else 'no, conservative'}). "
+                          f"At {fast['states_above_tolerance']} of {check['n_states']} states it exceeds the "
+                          "fallback tolerance: those queries would have gone to EF.", "",
+                      "| load | tolerance (sd) | states above | within 2 fast sd |", "| --- | --- | --- | --- |"]
+            for n in _LOADS:
+                w = per[n]["within_2sd"]
+                lines.append(f"| {n} | {_fmt(per[n]['tolerance'])} | {per[n]['states_above_tolerance']} | "
+                             f"{'-' if w is None else f'{100 * w:.0f} %'} |")
         lines += ["", "![error estimate](error_estimate.png)"]
+    fb = report.get("fallback")
+    if fb:
+        st = fb.get("statistics") or {}
+        frac = fb.get("fallback_fraction")
+        lines += ["", "## Surrogate simulation with the EF fallback", "",
+                  f"Each query whose fast error estimate exceeded its tolerance (Fx..Tz: "
+                  f"{', '.join(_fmt(v) for v in fb['tolerance_N_Nmm'].values())} N / N·mm), or that fell outside the "
+                  f"training box, went to EF: {st.get('fallbacks', 0)} of {st.get('queries', 0)} queries"
+                  f"{'' if frac is None else f' ({100 * frac:.1f} %)'} "
+                  f"({st.get('fallbacks_above_tolerance', 0)} above tolerance, {st.get('fallbacks_outside_box', 0)} "
+                  f"outside the box). Status: {fb['status']}. CPU {fb['cpu_s']:.3f} s, speed-up "
+                  f"{_speedup_text(fb.get('speedup'))}; {fb['figures_met']} of {fb['figures_total']} seed "
+                  "figures (per column) met against the EF run.", "",
+                  "| quantity | RMSE | max abs error |", "| --- | --- | --- |"]
+        for col in COMPARED:
+            lines.append(f"| {col} | {_fmt(fb['rmse'][col])} | {_fmt(fb['mae'][col])} |")
     return lines
 
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from kneesim._output_dir import staged_output
 from kneesim.contact.spec import ContactSpec, ImplantSpec, build_contact_model
-from kneesim.study.bounds import SEED_BOUNDS, check_against_seed
+from kneesim.study.bounds import SEED_BOUNDS, check_against_seed, figure_ratios
 from kneesim.study.compare import compare
 from kneesim.study.error_estimate import surrogate_ef_check, write_ef_check
 from kneesim.study.figure import plot_figure1
@@ -36,7 +36,9 @@ class StudySettings:
     for the built-in ISO 14243-1-like approximation. restraint: ``iso2009`` | ``iso2002`` |
     ``none``. simulation: keyword arguments of :func:`kneesim.dynamics.simulate.simulate`
     (solver, tolerances, samples per cycle). build: fields of
-    :class:`kneesim.surrogate.build.BuildSettings`.
+    :class:`kneesim.surrogate.build.BuildSettings`. fallback_tolerance: None (default), or run a
+    further surrogate simulation with the EF fallback (:class:`kneesim.surrogate.fallback.FallbackContactModel`)
+    at this factor (-) on the seed RMSE bound per load, reported beside the plain one.
     """
 
     contact: ContactSpec = field(default_factory=ContactSpec)
@@ -45,6 +47,7 @@ class StudySettings:
     cycles: int = 1
     simulation: dict = field(default_factory=dict)
     build: dict = field(default_factory=dict)
+    fallback_tolerance: float | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -61,6 +64,7 @@ class StudySettings:
         parts = {"ef_simulation": ["contact", "profile_csv", "restraint", "cycles", "simulation"]}
         parts["surrogate_build"] = parts["ef_simulation"] + ["build"]
         parts["surrogate_simulation"] = parts["surrogate_build"]
+        parts["fallback_simulation"] = parts["surrogate_build"] + ["fallback_tolerance"]
         blob = json.dumps({k: d[k] for k in parts[stage]}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -198,6 +202,15 @@ def reproduce(
         settings.stage_key("surrogate_simulation"), surrogate, run, progress,
         {**summary_extra, "contact_model": "surrogate"}, reused, must_finish=False)
     complete = sur_result.status == "ok"
+    fallback = None
+    if settings.fallback_tolerance is not None:
+        from kneesim.surrogate.fallback import FallbackContactModel
+
+        fallback = FallbackContactModel(surrogate, ef_model, settings.fallback_tolerance)
+        fb_result, fb_summary = _simulation_stage(
+            "stage 3b/4 surrogate simulation with the EF fallback", out_dir / "fallback_simulation",
+            settings.stage_key("fallback_simulation"), fallback, run, progress,
+            {**summary_extra, "contact_model": "surrogate+EF fallback"}, reused, must_finish=False)
 
     # 4. comparison, report, figure
     _log("stage 4/4 comparison, report and figure", progress)
@@ -205,6 +218,8 @@ def reproduce(
     # An incomplete surrogate run is compared over the span it covers; its CPU time is that of
     # a part of the cycle, so no speed-up is claimed from it.
     timed = {"ef_simulation": ef_model, **({"surrogate_simulation": surrogate} if complete else {})}
+    if fallback is not None and fb_result.status == "ok":
+        timed["fallback_simulation"] = fallback
     _log(f"timing the {' and the '.join(n.replace('_', ' ') for n in timed)} ({TIMING_REPEATS} runs each)",
          progress)
     timing = repeated_cpu(timed, run)
@@ -216,7 +231,7 @@ def reproduce(
     }
     speedup = cpu["ef_simulation"] / max(cpu["surrogate_simulation"], 1e-12) if complete else None
     period_s = float(run["profile"].period_s)
-    check = surrogate_ef_check(surrogate, ef_model, sur_result)
+    check = surrogate_ef_check(surrogate, ef_model, sur_result, settings.fallback_tolerance or 1.0)
     peak = int(np.argmax(ef_result.applied[:, 0]))
     state = ef_model.evaluate(ef_result.pose[peak])
     figure = dict(
@@ -247,6 +262,7 @@ def reproduce(
         "ef_check_at_surrogate_states": check["summary"],
         "refinement": _refinement_summary(build_report.get("refinement")),
         "n_training": build_report.get("n_training", build_report.get("n_accepted")),
+        "fallback": None if fallback is None else _fallback_summary(ef_result, fb_result, fb_summary, timing, cpu, fallback),
         "out_of_box_queries": sur_summary.get("out_of_box_queries"),
         "surrogate_queries": sur_summary.get("surrogate_queries"),
         "peak_axial_load": {"time_s": float(ef_result.time_s[peak]),
@@ -264,6 +280,25 @@ def reproduce(
         write_report_json(report, stage)
         write_report_md({**report, "seed_bounds": report["seed_bounds"]["check"]}, stage)
     return report
+
+
+def _fallback_summary(ef_result, fb_result, fb_summary: dict, timing: dict, cpu: dict, fallback) -> dict:
+    """The fallback run's block of the report: its tolerances, how many queries fell back (and
+    why), its CPU time and speed-up, and its errors against the EF run with the seed verdicts."""
+    complete = fb_result.status == "ok"
+    stats = (fb_summary.get("settings") or {}).get("contact_model_statistics") or {}
+    fb_cpu = timing["fallback_simulation"]["median"] if complete else float(fb_summary["cpu_s"])
+    speedup = cpu["ef_simulation"] / max(fb_cpu, 1e-12) if complete else None
+    errors = compare(ef_result, fb_result)
+    verdicts = check_against_seed(errors, speedup, complete)
+    ratios = figure_ratios(errors)
+    queries = stats.get("queries", 0)
+    return {"tolerance_N_Nmm": dict(zip(("Fx", "Fy", "Fz", "Tx", "Ty", "Tz"), fallback.tolerance.tolist())),
+            "status": fb_result.status, "message": fb_result.message, "statistics": stats,
+            "fallback_fraction": (stats.get("fallbacks", 0) / queries) if queries else None,
+            "cpu_s": fb_cpu, "speedup": speedup, "rmse": errors["rmse"], "mae": errors["mae"],
+            "figures_met": sum(r < 1 for r in ratios.values()) if complete else 0, "figures_total": len(ratios),
+            "figure_ratios": ratios, "seed_bounds": verdicts}
 
 
 def _refinement_summary(refinement: dict | None) -> dict | None:

@@ -56,11 +56,11 @@ import numpy as np
 from numba import njit
 
 from kneesim.geometry.pose import validate_pose
-from kneesim.surrogate.kriging_packed import (REC_K, REC_LEN, pack_kriging_group, predict_record_into,
-                                              record_scratch_size, shares_kernel)
+from kneesim.surrogate.kriging_packed import (REC_K, REC_LEN, local_variance_record, pack_kriging_group,
+                                              predict_record_into, record_scratch_size, shares_kernel)
 
 __all__ = ["PACK_MAGIC", "PACK_VERSION", "PackedSurrogate", "pack_surrogate", "reduced_pose_packed",
-           "surrogate_loads_packed"]
+           "surrogate_load_variance_packed", "surrogate_loads_packed"]
 
 FORWARD_OUTPUTS = ("Fy", "Tx")  # functions of the pose (xt, yt, zt, xr, yr, zr)
 LOAD_OUTPUTS = ("Fx", "Fz", "Ty", "Tz")  # functions of SAMPLE_NAMES, used by loads()
@@ -240,6 +240,38 @@ def surrogate_loads_packed(pose, data, out):
     fwd = int(data[P_FORWARD_BOX])
     inv = int(data[P_INVERSE_BOX])
     return _inside(w, data[fwd : fwd + 12]) and _inside(z, data[inv : inv + 12])
+
+
+@njit(cache=True)
+def _stage_variance(x, data, slot, m, var):
+    """:func:`local_variance_record` of each output of the stage in data[slot] at x (6,), into
+    var (the outputs of one group record share one kernel, so one value serves them)."""
+    b = int(data[slot])
+    pos = 0
+    for r in range(int(data[b])):
+        o = int(data[b + 1 + r])
+        rec = data[o : o + int(data[o + REC_LEN])]
+        f = local_variance_record(x, rec, m)
+        for k in range(int(rec[REC_K])):
+            var[pos + k] = f
+        pos += int(rec[REC_K])
+
+
+@njit(cache=True)
+def surrogate_load_variance_packed(pose, data, m, out, var):
+    """:func:`surrogate_loads_packed` (its loads into out (6,), its return value returned) and
+    the local simple-Kriging variance factor of each load's model (-), into var (6,) in load
+    order [Fx, Fy, Fz, Tx, Ty, Tz]: Fy, Tx at the forward models' input, the others at
+    z = (Fy, Tx, xt, zt, yr, zr), each conditioned on its m most correlated training points
+    (:func:`~kneesim.surrogate.kriging_packed.local_variance_record`). Allocates (not for a
+    cfunc): the fast error estimate of ``SurrogateContactModel.loads_with_sd``."""
+    inside = surrogate_loads_packed(pose, data, out)
+    z, w, stage_out, _ = _scratch(data)
+    _stage_variance(w, data, P_FORWARD, m, stage_out)
+    var[1], var[3] = stage_out[0], stage_out[1]
+    _stage_variance(z, data, P_LOADS, m, stage_out)
+    var[0], var[2], var[4], var[5] = stage_out[0], stage_out[1], stage_out[2], stage_out[3]
+    return inside
 
 
 class PackedSurrogate:

@@ -19,7 +19,7 @@ from numba import njit
 from kneesim.surrogate.fast_exp import _FASTMATH, _expneg
 from kneesim.surrogate.kriging import _CODE, _SQRT5, CONTINUATION_AT_LEAST, CONTINUATION_CONSTANT, Kriging
 
-__all__ = ["KrigingStack", "pack_kriging", "pack_kriging_group", "predict_record", "predict_record_into",
+__all__ = ["KrigingStack", "local_variance_record", "pack_kriging", "pack_kriging_group", "predict_record", "predict_record_into",
            "record_scratch_size", "shares_kernel"]
 
 
@@ -486,3 +486,87 @@ class KrigingStack:
             out = np.empty(self.k)
         _stack_predict_one(x, self.data, self.offsets, self.scratch, out)
         return out
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def local_variance_record(x, rec, m):
+    """Simple-Kriging variance factor (-) of record ``rec``'s kernel at x (d,) in input units,
+    conditioned on the ``m`` training points most correlated with x: 1 - r_m' R_mm^-1 r_m,
+    in [0, 1] (times an output's process variance sigma2: its error variance).
+
+    Why local: the full Kriging variance costs O(n^2) per query (``Kriging.predict_sd``), far
+    too slow for every evaluation of a simulation; conditioning on fewer points can only raise
+    the simple-Kriging variance, so this is an upper estimate of the full one that costs one
+    kernel pass and an m x m Cholesky. The factor is built incrementally in decreasing order of
+    correlation; a point whose pivot is below 1e-10 (nearly a combination of those already
+    taken: it adds no information) is skipped rather than failing the factorisation.
+    Allocates its own (n + m^2 + 2m) scratch: call it from Python or njit code, not a cfunc."""
+    code = int(rec[REC_CODE])
+    d = int(rec[REC_D])
+    n = int(rec[REC_N])
+    p = int(rec[REC_P])
+    o = _REC_HEADER
+    lower, inv_range, w = rec[o : o + d], rec[o + d : o + 2 * d], rec[o + 2 * d : o + 3 * d]
+    o += 3 * d + 2 * p
+    ut = rec[o : o + d * n]
+    a = np.empty(d)
+    for j in range(d):
+        a[j] = (x[j] - lower[j]) * inv_range[j] * w[j]
+    r = np.empty(n)
+    if d == 6:  # the code branch outside the loops, so that each loop vectorises
+        u0, u1, u2, u3, u4, u5 = a[0], a[1], a[2], a[3], a[4], a[5]
+        r0, r1, r2 = ut[0:n], ut[n : 2 * n], ut[2 * n : 3 * n]
+        r3, r4, r5 = ut[3 * n : 4 * n], ut[4 * n : 5 * n], ut[5 * n : 6 * n]
+        if code == 0:
+            for i in range(n):
+                r[i] = _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+        elif code == 1:
+            for i in range(n):
+                r[i] = _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+        else:
+            for i in range(n):
+                r[i] = _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+    else:
+        for i in range(n):
+            s = 0.0
+            for j in range(d):
+                s += _distance_term(code, a[j] - ut[j * n + i])
+            r[i] = _correlation_value(code, s)
+    m = min(m, n)
+    # the m largest correlations, in decreasing order (a partition, then a sort of m)
+    threshold = np.partition(r, n - m)[n - m]
+    top = np.nonzero(r >= threshold)[0]
+    order = top[np.argsort(-r[top])][:m]
+    chol = np.zeros((m, m))  # lower Cholesky factor of R over the kept points
+    kept_idx = np.empty(m, dtype=np.int64)
+    v = np.zeros(m)  # L^-1 r over the kept points
+    row = np.zeros(m)
+    kept = 0
+    factor = 1.0
+    for c in range(m):
+        ic = order[c]
+        for k in range(kept):  # row = L^-1 R[kept, ic], forward substitution
+            ik = kept_idx[k]
+            s = 0.0
+            for j in range(d):
+                s += _distance_term(code, ut[j * n + ik] - ut[j * n + ic])
+            s = _correlation_value(code, s)
+            for q in range(k):
+                s -= chol[k, q] * row[q]
+            row[k] = s / chol[k, k]
+        pivot = 1.0
+        dot = 0.0
+        for k in range(kept):
+            pivot -= row[k] * row[k]
+            dot += row[k] * v[k]
+        if pivot <= 1e-10:
+            continue
+        diag = math.sqrt(pivot)
+        for k in range(kept):
+            chol[kept, k] = row[k]
+        chol[kept, kept] = diag
+        v[kept] = (r[ic] - dot) / diag
+        factor -= v[kept] * v[kept]
+        kept_idx[kept] = ic
+        kept += 1
+    return max(factor, 0.0)

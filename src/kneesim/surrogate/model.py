@@ -74,6 +74,7 @@ from kneesim.surrogate.compiled import (
     REFERENCE_OUTPUTS,
     pack_surrogate,
     reduced_pose_packed,
+    surrogate_load_variance_packed,
     surrogate_loads_packed,
 )
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
@@ -85,6 +86,7 @@ FORMAT_VERSION = 4
 INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
 POSE_INPUTS = ("xt", "yt", "zt", "xr", "yr", "zr")
 LOAD_NAMES_6 = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")  # the columns of loads()
+LOCAL_SD_NEIGHBOURS = 32  # loads_with_sd: 1.0-1.2x the full sd median on built-in and DM (docs/surrogate.md)
 MODEL_JSON, ARRAYS_NPZ = "model.json", "arrays.npz"
 _TRAIN_KEYS = ("indices", "inputs", "poses", "loads")
 
@@ -153,6 +155,7 @@ class SurrogateContactModel(ContactModel):
         inv = [self.inverse[n] for n in LOAD_OUTPUTS]
         self.inverse_box = (np.max([m.lower_ for m in inv], axis=0), np.min([m.upper_ for m in inv], axis=0))
         self._packed = pack_surrogate(self)  # what loads() and the compiled simulator evaluate
+        self._process_sd = np.sqrt([(self.forward.get(n) or self.inverse[n]).sigma2_ for n in LOAD_NAMES_6])
         self.query_count = 0
         self.out_of_box_count = 0
 
@@ -219,6 +222,45 @@ class SurrogateContactModel(ContactModel):
             kriging = self.forward[name] if name in FORWARD_OUTPUTS else self.inverse[name]
             sd[:, col] = scale[name] * kriging.predict_sd(W if name in FORWARD_OUTPUTS else Z)
         return sd
+
+    def loads_with_sd(self, pose, neighbours: int | None = None,
+                      calibrated: bool = True) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(loads (6,), fast error estimate (6,), inside) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at ``pose``
+        (6,) [mm, deg]: :meth:`loads`, whether the query was inside the training boxes (False also
+        at a lift-off, as :func:`~kneesim.surrogate.compiled.surrogate_loads_packed`) and, per load, the simple-Kriging sd of its model conditioned
+        on the ``neighbours`` training points most correlated with the query
+        (:func:`kneesim.surrogate.kriging_packed.local_variance_record`; None: the count the
+        model was calibrated with, else ``LOCAL_SD_NEIGHBOURS``), times its own calibration
+        factor :attr:`fast_sd_scale` (fitted like ``sd_scale`` to the refinement's EF check;
+        applied only for the calibrated count and when ``calibrated``). Conditioning on fewer
+        points can only raise the simple-Kriging variance, so the raw estimate is an upper
+        estimate of the full one (:meth:`load_sd`), and it is cheap enough for every query of a
+        simulation (the EF fallback, :class:`kneesim.surrogate.fallback.FallbackContactModel`).
+        Counted like :meth:`loads`."""
+        q = np.asarray(pose, dtype=np.float64)
+        if q.shape != (6,) or not np.isfinite(q).all():
+            q = validate_pose(pose)  # raises PoseError with the documented message
+        stored = self.meta.get("fast_sd_scale") or {}
+        count = int(stored.get("neighbours", LOCAL_SD_NEIGHBOURS)) if neighbours is None else neighbours
+        if not (isinstance(count, (int, np.integer)) and count >= 1):
+            raise ValueError(f"neighbours must be an integer >= 1, got {neighbours!r}")
+        out, var = np.empty(6), np.empty(6)
+        inside = surrogate_load_variance_packed(q, self._packed, int(count), out, var)
+        self.query_count += 1
+        self.out_of_box_count += not inside
+        sd = self._process_sd * np.sqrt(var)
+        if calibrated and stored and int(stored.get("neighbours", -1)) == count:
+            sd = sd * np.array([float(stored.get(n, 1.0)) for n in LOAD_NAMES_6])
+        return out, sd, bool(inside)
+
+    @property
+    def fast_sd_scale(self) -> dict:
+        """{load name: factor (-)} applied to the local estimate of :meth:`loads_with_sd` (1 for
+        a model not refined: the raw, conservative estimate), plus ``neighbours``: the count it
+        was calibrated with."""
+        stored = self.meta.get("fast_sd_scale") or {}
+        return {"neighbours": int(stored.get("neighbours", LOCAL_SD_NEIGHBOURS)),
+                **{n: float(stored.get(n, 1.0)) for n in LOAD_NAMES_6}}
 
     @property
     def sd_scale(self) -> dict:

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from kneesim.contact.base import LayerPenetrationError
+from kneesim.surrogate.model import LOCAL_SD_NEIGHBOURS
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
 
 __all__ = ["RefineSettings", "ef_check", "refine_surrogate"]
@@ -362,7 +363,7 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     training = {k: np.asarray(v) for k, v in model.training.items()}
     training.setdefault("indices", np.arange(len(training["poses"])))
     training["outputs"] = _outputs(training["poses"], training["loads"])
-    base_meta = {k: v for k, v in model.meta.items() if k != "sd_scale"}
+    base_meta = {k: v for k, v in model.meta.items() if k not in ("sd_scale", "fast_sd_scale")}
     model.meta = base_meta
     rounds, t0, best = [], time.perf_counter(), None
     n_base = 0
@@ -416,7 +417,9 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     # The round whose model checked best (a refit can make the next run worse: on DM, round 1's
     # run was), with its error estimate calibrated on its own check.
     _, chosen_round, model, check = best
-    model.meta = {**model.meta, "sd_scale": _calibration(check)}
+    fast = np.array([model.loads_with_sd(p, calibrated=False)[1] for p in check["poses"]]).reshape(-1, 6)
+    model.meta = {**model.meta, "sd_scale": _calibration(check),
+                  "fast_sd_scale": {"neighbours": LOCAL_SD_NEIGHBOURS, **_calibration({**check, "sd_raw": fast})}}
     report = {"settings": settings.to_dict(), "rounds": rounds, "stop": stop_reason, "chosen_round": chosen_round,
               "n_baseline_states_added": n_base, "n_tube_points_added": n_tube,
               "n_training_after": int(len(model.training["poses"])), "refine_s": time.perf_counter() - t0,

@@ -1,0 +1,101 @@
+"""The surrogate with an EF fallback: where the surrogate's own error estimate says it is
+wrong, the query goes to the model it replaces.
+
+One job: :class:`FallbackContactModel`, a :class:`kneesim.contact.base.ContactModel` that
+answers each query with the surrogate's loads, unless
+
+- the query is outside the surrogate's training boxes (or the surrogate says lift-off), or
+- any load's fast error estimate (:meth:`SurrogateContactModel.loads_with_sd`: the local
+  simple-Kriging sd, calibrated on the refinement's EF check) exceeds its tolerance,
+
+in which case it returns the fallback model's loads (EF) for that query, exactly. It counts
+queries and fallbacks by reason (:meth:`FallbackContactModel.statistics`), which a simulation
+reports. The idea is Halloran et al. 2009's adaptive surrogate (FE called where the surrogate
+had no data, 5 % of steps there); the tolerance defaults to the seed's RMSE bound per load
+(3 N, 110 N·mm): an estimated error above what the study allows for the whole cycle.
+
+It has no compiled path (the EF model has none): the simulator calls it back from the compiled
+integrator, so a run costs Python per query even where nothing falls back.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from kneesim.contact.base import ContactModel, as_contact_model
+from kneesim.surrogate.refine import LOAD_NAMES, SEED_RMSE_BOUND
+
+__all__ = ["FallbackContactModel", "fallback_tolerance"]
+
+
+def fallback_tolerance(tolerance) -> np.ndarray:
+    """Per load tolerance (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] from ``tolerance``: a factor (-)
+    on the seed's RMSE bound per load, or {load name: N or N·mm} (missing loads: never)."""
+    if isinstance(tolerance, dict):
+        bad = sorted(set(tolerance) - set(LOAD_NAMES))
+        if bad:
+            raise ValueError(f"fallback tolerance: unknown load(s) {bad}; loads are {list(LOAD_NAMES)}")
+        tol = np.array([float(tolerance.get(n, np.inf)) for n in LOAD_NAMES])
+    else:
+        factor = float(tolerance)
+        if not factor > 0:
+            raise ValueError(f"fallback tolerance factor must be > 0 (x the seed RMSE bound), got {tolerance!r}")
+        tol = factor * np.array([SEED_RMSE_BOUND[n] for n in LOAD_NAMES])
+    if np.any(~(tol > 0)):
+        raise ValueError(f"fallback tolerances must be > 0 (N, N·mm), got {tol.tolist()}")
+    return tol
+
+
+class FallbackContactModel(ContactModel):
+    """Surrogate loads, EF loads where the surrogate's error estimate exceeds ``tolerance``.
+
+    surrogate: a :class:`kneesim.surrogate.model.SurrogateContactModel`; fallback: the model it
+    replaces (any :class:`ContactModel`, e.g. the EF model it was built from); tolerance: a
+    factor (-) on the seed RMSE bound per load (1.0: 3 N, 110 N·mm) or {load: N or N·mm}
+    (:func:`fallback_tolerance`); neighbours: the local estimate's count (None: the one the
+    surrogate was calibrated with); outside: also fall back for queries outside the training
+    boxes or at a surrogate lift-off (default True).
+
+    ``loads(pose)``: (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at pose (6,) [mm, deg].
+    ``statistics()``: running counts ``queries``, ``fallbacks``, ``fallbacks_outside_box``,
+    ``fallbacks_above_tolerance`` and per load ``above_tolerance_<name>``.
+    """
+
+    def __init__(self, surrogate, fallback, tolerance=1.0, neighbours: int | None = None, outside: bool = True):
+        self.surrogate = surrogate
+        self.fallback = as_contact_model(fallback)
+        self.tolerance = fallback_tolerance(tolerance)
+        self.neighbours = neighbours
+        self.outside = bool(outside)
+        self._counts = {"queries": 0, "fallbacks": 0, "fallbacks_outside_box": 0, "fallbacks_above_tolerance": 0,
+                        **{f"above_tolerance_{n}": 0 for n in LOAD_NAMES}}
+
+    def decide(self, pose) -> tuple[np.ndarray, np.ndarray, bool, np.ndarray]:
+        """(surrogate loads (6,), error estimate (6,) N / N·mm, inside (bool), above (6,) bool):
+        what :meth:`loads` decides on, without calling the fallback or counting."""
+        loads, sd, inside = self.surrogate.loads_with_sd(pose, self.neighbours)
+        return loads, sd, inside, sd > self.tolerance
+
+    def loads(self, pose) -> np.ndarray:
+        loads, _, inside, above = self.decide(pose)
+        c = self._counts
+        c["queries"] += 1
+        for name, a in zip(LOAD_NAMES, above):
+            c[f"above_tolerance_{name}"] += bool(a)
+        if above.any():
+            c["fallbacks_above_tolerance"] += 1
+        elif self.outside and not inside:
+            c["fallbacks_outside_box"] += 1
+        else:
+            return loads
+        c["fallbacks"] += 1
+        return np.asarray(self.fallback.loads(pose), dtype=float)
+
+    def statistics(self) -> dict:
+        return dict(self._counts)
+
+    def static_guess(self):
+        return self.surrogate.static_guess()
+
+    def __repr__(self) -> str:
+        return (f"FallbackContactModel(tolerance={self.tolerance.tolist()} N / N·mm, "
+                f"outside={self.outside}, fallback={type(self.fallback).__name__})")
