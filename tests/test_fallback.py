@@ -65,15 +65,17 @@ def test_loads_with_sd_are_the_loads_and_the_scaled_local_sd(surrogate):
         local, _ = _explicit_local_variance(fy, w, 32)
         assert sd[1] == pytest.approx(np.sqrt(fy.sigma2_ * max(local, 0.0)), rel=1e-6, abs=1e-9)
     # a calibration for the count it was made with scales it; for another count it does not apply
-    model.meta = {**model.meta, "fast_sd_scale": {"neighbours": 32, "Fy": 3.0}}
+    model.meta = {**model.meta, "fast_sd_scale": {"neighbours": 32, "Fy": 3.0}, "fast_sd_noise": {"Tx": 4.0}}
     try:
         _, scaled, _ = model.loads_with_sd(P[0])
         _, raw, _ = model.loads_with_sd(P[0], calibrated=False)
-        np.testing.assert_allclose(scaled, raw * [1, 3, 1, 1, 1, 1])
+        _, interp, _ = model.loads_with_sd(P[0], include_noise=False)
+        np.testing.assert_allclose(interp, raw * [1, 3, 1, 1, 1, 1])
+        np.testing.assert_allclose(scaled, np.hypot(interp, [0, 0, 0, 4.0, 0, 0]))
         np.testing.assert_array_equal(model.loads_with_sd(P[0], neighbours=10)[1],
                                       model.loads_with_sd(P[0], neighbours=10, calibrated=False)[1])
     finally:
-        model.meta = {k: v for k, v in model.meta.items() if k != "fast_sd_scale"}
+        model.meta = {k: v for k, v in model.meta.items() if k not in ("fast_sd_scale", "fast_sd_noise")}
     with pytest.raises(ValueError, match="neighbours"):
         model.loads_with_sd(P[0], neighbours=0)
 
@@ -82,7 +84,7 @@ def test_fallback_returns_exactly_the_fallback_loads_where_it_triggers(surrogate
     baseline, model = surrogate
     rng = np.random.default_rng(2)
     P = baseline.pose[::10] + rng.normal(0, 0.3, (len(baseline.pose[::10]), 6))
-    sds = np.array([model.loads_with_sd(p)[1][1] for p in P])
+    sds = np.array([model.loads_with_sd(p, include_noise=False)[1][1] for p in P])
     tol = float(np.median(sds))  # half the queries above it (Fy), half below
     fb = FallbackContactModel(model, MODEL, tolerance={"Fy": tol}, outside=False)
     n_above = 0
@@ -106,8 +108,8 @@ def test_fallback_returns_exactly_the_fallback_loads_where_it_triggers(surrogate
 
 
 def test_fallback_tolerances_and_bad_values():
-    np.testing.assert_array_equal(fallback_tolerance(1.0), [3, 3, 3, 110, 110, 110])
-    np.testing.assert_array_equal(fallback_tolerance(0.5), [1.5, 1.5, 1.5, 55, 55, 55])
+    np.testing.assert_array_equal(fallback_tolerance(1.0), [7.5, 7.5, 7.5, 125, 125, 125])
+    np.testing.assert_array_equal(fallback_tolerance(0.4), [3, 3, 3, 50, 50, 50])
     assert np.isinf(fallback_tolerance({"Fy": 2.0})[0])
     for bad in (0.0, -1.0, float("nan"), {"Fy": 0.0}):
         with pytest.raises(ValueError, match="tolerance"):

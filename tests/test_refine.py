@@ -95,7 +95,7 @@ def test_refit_interpolates_the_added_states_and_the_check_sees_it(built, refit)
     new = _new_points({"poses": P, "ef": L}, RefineSettings(state_margin=5.0), space)
     assert len(new["poses"]) == len(P)
     refined = _refit(model, _append(training, new), space, RefineSettings(refit=refit),
-                     {"n_starts": 1, "seed": 0, "nugget": 1e-10}, {"sd_scale": {"Fy": 2.0}})
+                     {"n_starts": 1, "seed": 0, "nugget": 1e-10}, {"sd_scale": {"Fy": 2.0}, "sd_noise": {"Tx": 3.0}})
     assert len(refined.training["poses"]) == len(model.training["poses"]) + len(P)
     after = ef_check(refined, MODEL, P)
     # Kriging interpolates: at its new training states the surrogate now gives the EF loads
@@ -103,7 +103,10 @@ def test_refit_interpolates_the_added_states_and_the_check_sees_it(built, refit)
     assert after["stats"]["Tx"]["rmse"] < 1e-2
     # the stored calibration scales the sd
     assert refined.sd_scale["Fy"] == 2.0 and refined.sd_scale["Fx"] == 1.0 and refined.sd_calibration == "ef-check"
-    np.testing.assert_allclose(refined.load_sd(P), refined.load_sd(P, calibrated=False) * [1, 2, 1, 1, 1, 1])
+    raw = refined.load_sd(P, calibrated=False)
+    np.testing.assert_allclose(refined.load_sd(P, include_noise=False), raw * [1, 2, 1, 1, 1, 1])
+    np.testing.assert_allclose(refined.load_sd(P), np.hypot(raw * [1, 2, 1, 1, 1, 1], [0, 0, 0, 3.0, 0, 0]))
+    assert refined.sd_noise["Tx"] == 3.0 and refined.sd_noise["Fy"] == 0.0
 
 
 def test_ef_check_statistics_are_those_of_its_arrays(built):
@@ -129,3 +132,22 @@ def test_bad_refine_settings_are_refused():
         BuildSettings.for_method("magic")
     assert BuildSettings.for_method("seed").refine.rounds == 0
     assert BuildSettings.for_method("refined").refine == RefineSettings()
+
+
+def test_calibration_recovers_a_known_noise_floor_and_scale():
+    """Errors drawn from N(0, noise^2 + (scale x sd)^2): the maximum-likelihood error model
+    finds both, per load (a load without errors gets scale 1, noise 0)."""
+    from kneesim.surrogate.refine import _calibration
+
+    rng = np.random.default_rng(5)
+    m = 4000
+    sd = rng.lognormal(0.0, 1.0, (m, 6))
+    noise = np.array([0.5, 2.0, 0.1, 3.0, 0.5, 0.0])  # each identifiable: scale x sd spans it
+    scale = np.array([3.0, 1.0, 10.0, 2.0, 0.5, 1.0])
+    e = rng.normal(0.0, 1.0, (m, 6)) * np.sqrt(noise**2 + (scale * sd) ** 2)
+    e[:, 5] = 0.0
+    cal = _calibration({"ef": e, "surrogate": np.zeros((m, 6)), "sd_raw": sd})
+    for j, name in enumerate(("Fx", "Fy", "Fz", "Tx", "Ty")):
+        assert cal["scale"][name] == pytest.approx(scale[j], rel=0.08), name
+        assert cal["noise"][name] == pytest.approx(noise[j], rel=0.15, abs=0.02 * scale[j]), name
+    assert cal["scale"]["Tz"] == 1.0 and cal["noise"]["Tz"] == 0.0

@@ -245,7 +245,7 @@ def test_the_fallback_run_reuses_the_study_and_counts_what_went_to_ef(study, tmp
     st = fb["statistics"]
     assert st["queries"] > 0 and st["fallbacks"] == st["fallbacks_above_tolerance"] + st["fallbacks_outside_box"]
     assert fb["fallback_fraction"] == pytest.approx(st["fallbacks"] / st["queries"])
-    assert fb["tolerance_N_Nmm"]["Fy"] == 1.5 and fb["tolerance_N_Nmm"]["Tx"] == 55.0
+    assert fb["tolerance_N_Nmm"]["Fy"] == 3.75 and fb["tolerance_N_Nmm"]["Tx"] == 62.5
     run, summary = read_run(copy / "fallback_simulation", ("ok", "diverged"))
     assert summary["settings"]["contact_model_statistics"] == st
     assert summary["settings"]["contact_path"] == "python-callback"

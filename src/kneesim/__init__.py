@@ -37,6 +37,7 @@ _API = {
     "SurrogateContactModel": "kneesim.surrogate.model",
     "load_surrogate": "kneesim.surrogate.model",
     "save_surrogate": "kneesim.surrogate.model",
+    "FallbackContactModel": "kneesim.surrogate.fallback",
     "BuildSettings": "kneesim.surrogate.build",
     "build_surrogate": "kneesim.surrogate.build",
     "StudySettings": "kneesim.study.reproduce",

@@ -42,8 +42,8 @@ def add_parser(subparsers) -> None:
                    help="refined method: infill rounds at most (default 6; it stops earlier once the EF check meets half the seed bounds)")
     p.add_argument("--fallback", type=float, default=None, metavar="FACTOR",
                    help="also run the surrogate with the EF fallback: queries whose error estimate exceeds FACTOR x "
-                        "the seed RMSE bound (3 N, 110 N·mm), or outside the training box, go to EF; the report "
-                        "says how many did (default: no fallback run)")
+                        "half the seed max-error bound (1: 7.5 N, 125 N·mm), or outside the training box, go to "
+                        "EF; the report says how many did (default: no fallback run)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (e.g. tcp://host:8786)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -70,7 +70,7 @@ def run(args) -> int:
     elif args.refine_rounds is not None:
         build["refine"] = {"rounds": args.refine_rounds}
     if args.fallback is not None and not args.fallback > 0:
-        raise CliError(f"--fallback {args.fallback}: the factor on the seed RMSE bound must be > 0 (e.g. 1)")
+        raise CliError(f"--fallback {args.fallback}: the factor on half the seed max-error bound must be > 0 (e.g. 1)")
     settings = StudySettings(
         contact=contact_spec_from_args(args),
         profile_csv=str(args.profile.resolve()) if args.profile else None,

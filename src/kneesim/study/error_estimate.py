@@ -9,7 +9,7 @@ model took its own motion). Written as ``ef_check.csv`` (one row per state) and
 report (per load RMSE, largest error, fraction within 2 sd). Also the fast local estimate
 the EF fallback decides on (``SurrogateContactModel.loads_with_sd``) and how many states it puts
 above the fallback tolerance (:func:`kneesim.surrogate.fallback.fallback_tolerance`, default the
-seed RMSE bound per load): the queries a fallback run would have sent to EF.
+half the seed max-error bound per load): the queries a fallback run would have sent to EF.
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ def surrogate_ef_check(surrogate, ef_model, result, tolerance=1.0) -> dict:
     calibrated, and the states above the fallback ``tolerance`` (:func:`fallback_tolerance`)}."""
     check = ef_check(surrogate, ef_model, result.pose)
     fast = np.array([surrogate.loads_with_sd(p)[1] for p in check["poses"]]).reshape(-1, 6)
+    interp = np.array([surrogate.loads_with_sd(p, include_noise=False)[1] for p in check["poses"]]).reshape(-1, 6)
     tol = fallback_tolerance(tolerance)
-    above = fast > tol
+    above = interp > tol  # what the fallback decides on
     ok = np.isfinite(check["ef"])
     err = np.abs(check["ef"] - check["surrogate"])
     fast_stats = {n: {"median_N_or_Nmm": float(np.median(fast[:, j])) if len(fast) else None,
@@ -81,7 +82,7 @@ def _plot(check: dict, path: Path) -> Path:
         ax.plot(pct, 2.0 * check["fast_sd"][:, j], color="tab:orange", lw=0.9, ls="--",
                 label="2 sd (fast local estimate, fallback)")
         tol = check["summary"]["fast_estimate"]["per_load"][name]["tolerance"]
-        ax.axhline(tol, color="tab:red", lw=0.8, ls=":", label="fallback tolerance (sd)")
+        ax.axhline(2.0 * tol, color="tab:red", lw=0.8, ls=":", label="2 x fallback tolerance (its interpolation part)")
         ax.plot(pct, err, color="black", lw=1.0, label="|EF - surrogate| at the same pose")
         st = check["stats"][name]
         ax.set_title(f"{name}: RMSE {st['rmse']:.3g}, {100 * st['within_2sd']:.0f} % within 2 sd", fontsize=10)

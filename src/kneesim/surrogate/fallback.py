@@ -5,14 +5,19 @@ One job: :class:`FallbackContactModel`, a :class:`kneesim.contact.base.ContactMo
 answers each query with the surrogate's loads, unless
 
 - the query is outside the surrogate's training boxes (or the surrogate says lift-off), or
-- any load's fast error estimate (:meth:`SurrogateContactModel.loads_with_sd`: the local
-  simple-Kriging sd, calibrated on the refinement's EF check) exceeds its tolerance,
+- any load's fast interpolation-error estimate (:meth:`SurrogateContactModel.loads_with_sd`
+  without its noise floor: the local simple-Kriging sd, calibrated on the refinement's EF
+  check) exceeds its tolerance,
 
 in which case it returns the fallback model's loads (EF) for that query, exactly. It counts
 queries and fallbacks by reason (:meth:`FallbackContactModel.statistics`), which a simulation
 reports. The idea is Halloran et al. 2009's adaptive surrogate (FE called where the surrogate
-had no data, 5 % of steps there); the tolerance defaults to the seed's RMSE bound per load
-(3 N, 110 N·mm): an estimated error above what the study allows for the whole cycle.
+had no data, 5 % of steps there).
+
+Default tolerance: half the seed's maximum-error bound per load (7.5 N, 125 N·mm), i.e. a
+query falls back where twice the estimate (~95 % of errors) would pass the study's max-error
+bound. The noise floor is left out of the decision: it is the EF model's own roughness
+between nearby poses, which EF at the query would not remove.
 
 It has no compiled path (the EF model has none): the simulator calls it back from the compiled
 integrator, so a run costs Python per query even where nothing falls back.
@@ -22,14 +27,15 @@ from __future__ import annotations
 import numpy as np
 
 from kneesim.contact.base import ContactModel, as_contact_model
-from kneesim.surrogate.refine import LOAD_NAMES, SEED_RMSE_BOUND
+from kneesim.surrogate.refine import LOAD_NAMES, SEED_MAX_BOUND
 
 __all__ = ["FallbackContactModel", "fallback_tolerance"]
 
 
 def fallback_tolerance(tolerance) -> np.ndarray:
-    """Per load tolerance (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] from ``tolerance``: a factor (-)
-    on the seed's RMSE bound per load, or {load name: N or N·mm} (missing loads: never)."""
+    """Per load tolerance (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] on the error estimate from
+    ``tolerance``: a factor (-) on half the seed's maximum-error bound per load (1: 7.5 N,
+    125 N·mm), or {load name: N or N·mm} (missing loads: never)."""
     if isinstance(tolerance, dict):
         bad = sorted(set(tolerance) - set(LOAD_NAMES))
         if bad:
@@ -38,8 +44,9 @@ def fallback_tolerance(tolerance) -> np.ndarray:
     else:
         factor = float(tolerance)
         if not factor > 0:
-            raise ValueError(f"fallback tolerance factor must be > 0 (x the seed RMSE bound), got {tolerance!r}")
-        tol = factor * np.array([SEED_RMSE_BOUND[n] for n in LOAD_NAMES])
+            raise ValueError(f"fallback tolerance factor must be > 0 (x half the seed max-error bound), "
+                             f"got {tolerance!r}")
+        tol = factor * 0.5 * np.array([SEED_MAX_BOUND[n] for n in LOAD_NAMES])
     if np.any(~(tol > 0)):
         raise ValueError(f"fallback tolerances must be > 0 (N, N·mm), got {tol.tolist()}")
     return tol
@@ -50,7 +57,7 @@ class FallbackContactModel(ContactModel):
 
     surrogate: a :class:`kneesim.surrogate.model.SurrogateContactModel`; fallback: the model it
     replaces (any :class:`ContactModel`, e.g. the EF model it was built from); tolerance: a
-    factor (-) on the seed RMSE bound per load (1.0: 3 N, 110 N·mm) or {load: N or N·mm}
+    factor (-) on half the seed max-error bound per load (1.0: 7.5 N, 125 N·mm) or {load: N or N·mm}
     (:func:`fallback_tolerance`); neighbours: the local estimate's count (None: the one the
     surrogate was calibrated with); outside: also fall back for queries outside the training
     boxes or at a surrogate lift-off (default True).
@@ -70,9 +77,9 @@ class FallbackContactModel(ContactModel):
                         **{f"above_tolerance_{n}": 0 for n in LOAD_NAMES}}
 
     def decide(self, pose) -> tuple[np.ndarray, np.ndarray, bool, np.ndarray]:
-        """(surrogate loads (6,), error estimate (6,) N / N·mm, inside (bool), above (6,) bool):
-        what :meth:`loads` decides on, without calling the fallback or counting."""
-        loads, sd, inside = self.surrogate.loads_with_sd(pose, self.neighbours)
+        """(surrogate loads (6,), interpolation-error estimate (6,) N / N·mm, inside (bool),
+        above (6,) bool): what :meth:`loads` decides on, without calling the fallback."""
+        loads, sd, inside = self.surrogate.loads_with_sd(pose, self.neighbours, include_noise=False)
         return loads, sd, inside, sd > self.tolerance
 
     def loads(self, pose) -> np.ndarray:

@@ -202,41 +202,55 @@ class SurrogateContactModel(ContactModel):
         self.out_of_box_count += not inside  # outside a box, or lifted off (module docstring)
         return out
 
-    def load_sd(self, poses, loads=None, calibrated: bool = True) -> np.ndarray:
+    def load_sd(self, poses, loads=None, calibrated: bool = True, include_noise: bool = True) -> np.ndarray:
         """The error estimate (m, 6) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] of :meth:`loads` at
-        ``poses`` (m, 6) [mm, deg]: each load's Kriging standard deviation
+        ``poses`` (m, 6) [mm, deg]: from each load's Kriging standard deviation
         (:meth:`kneesim.surrogate.kriging.Kriging.predict_sd`) - Fy, Tx from the forward models
         at the reduced pose, Fx, Fz, Ty, Tz from the inverse models at (Fy, Tx, xt, zt, yr, zr)
-        with the predicted Fy, Tx - times the model's calibration factor ``sd_scale`` (per
-        load, from EF checks at its own trajectory when it was refined; 1 = the Kriging sd as
-        it is, see :attr:`sd_calibration`). ``loads``: the loads at ``poses`` if already known
-        (m, 6), else computed. ``calibrated=False``: the raw Kriging sd. Not used inside a
-        simulation (O(n^2) per query): for reports and checks."""
+        with the predicted Fy, Tx - through the model's calibrated error model
+        (:meth:`calibrated_sd`: sqrt(noise^2 + (sd_scale x sd)^2), fitted to EF checks at its own
+        trajectory when it was refined; see :attr:`sd_calibration`). ``loads``: the loads at
+        ``poses`` if already known (m, 6), else computed. ``calibrated=False``: the raw Kriging
+        sd; ``include_noise=False``: without the noise floor (the interpolation part only). Not
+        used inside a simulation (O(n^2) per query): for reports and checks."""
         P = np.atleast_2d(np.asarray(poses, dtype=np.float64))
         L = np.array([self.loads(p) for p in P]) if loads is None else np.atleast_2d(np.asarray(loads, float))
         W = self.reduced_poses(P)
         Z = np.column_stack([L[:, 1], L[:, 3], P[:, 0], P[:, 2], P[:, 4], P[:, 5]])
-        scale = self.sd_scale if calibrated else dict.fromkeys(LOAD_NAMES_6, 1.0)
         sd = np.empty((len(P), 6))
         for col, name in enumerate(LOAD_NAMES_6):
             kriging = self.forward[name] if name in FORWARD_OUTPUTS else self.inverse[name]
-            sd[:, col] = scale[name] * kriging.predict_sd(W if name in FORWARD_OUTPUTS else Z)
-        return sd
+            sd[:, col] = kriging.predict_sd(W if name in FORWARD_OUTPUTS else Z)
+        return self.calibrated_sd(sd, include_noise=include_noise) if calibrated else sd
 
-    def loads_with_sd(self, pose, neighbours: int | None = None,
-                      calibrated: bool = True) -> tuple[np.ndarray, np.ndarray, bool]:
+    def calibrated_sd(self, sd_raw, include_noise: bool = True, fast: bool = False) -> np.ndarray:
+        """The calibrated estimate (..., 6) [N, N·mm] from raw Kriging sds (..., 6):
+        sqrt(noise^2 + (scale x sd_raw)^2) per load with the full estimate's (``sd_scale``,
+        ``sd_noise``) or, ``fast``, the fast one's (``fast_sd_scale``, ``fast_sd_noise``)
+        calibration; scale 1, noise 0 where the model has none."""
+        prefix = "fast_sd" if fast else "sd"
+        scale = self.meta.get(f"{prefix}_scale") or {}
+        noise = self.meta.get(f"{prefix}_noise") or {}
+        sd = np.asarray(sd_raw, dtype=float) * np.array([float(scale.get(n, 1.0)) for n in LOAD_NAMES_6])
+        if not include_noise:
+            return sd
+        return np.sqrt(sd * sd + np.array([float(noise.get(n, 0.0)) for n in LOAD_NAMES_6]) ** 2)
+
+    def loads_with_sd(self, pose, neighbours: int | None = None, calibrated: bool = True,
+                      include_noise: bool = True) -> tuple[np.ndarray, np.ndarray, bool]:
         """(loads (6,), fast error estimate (6,), inside) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at ``pose``
         (6,) [mm, deg]: :meth:`loads`, whether the query was inside the training boxes (False also
-        at a lift-off, as :func:`~kneesim.surrogate.compiled.surrogate_loads_packed`) and, per load, the simple-Kriging sd of its model conditioned
-        on the ``neighbours`` training points most correlated with the query
-        (:func:`kneesim.surrogate.kriging_packed.local_variance_record`; None: the count the
-        model was calibrated with, else ``LOCAL_SD_NEIGHBOURS``), times its own calibration
-        factor :attr:`fast_sd_scale` (fitted like ``sd_scale`` to the refinement's EF check;
-        applied only for the calibrated count and when ``calibrated``). Conditioning on fewer
-        points can only raise the simple-Kriging variance, so the raw estimate is an upper
-        estimate of the full one (:meth:`load_sd`), and it is cheap enough for every query of a
-        simulation (the EF fallback, :class:`kneesim.surrogate.fallback.FallbackContactModel`).
-        Counted like :meth:`loads`."""
+        at a lift-off, as :func:`~kneesim.surrogate.compiled.surrogate_loads_packed`) and, per load,
+        the simple-Kriging sd of its model conditioned on the ``neighbours`` training points most
+        correlated with the query (:func:`kneesim.surrogate.kriging_packed.local_variance_record`;
+        None: the count the model was calibrated with, else ``LOCAL_SD_NEIGHBOURS``) through its
+        own calibrated error model (:meth:`calibrated_sd` with ``fast``; applied only for the
+        calibrated count and when ``calibrated``; ``include_noise=False``: the interpolation
+        part only, on which the EF fallback decides). Conditioning on fewer points can only raise
+        the simple-Kriging variance, so the raw estimate is an upper estimate of the full one
+        (:meth:`load_sd`), and it is cheap enough for every query of a simulation (the EF
+        fallback, :class:`kneesim.surrogate.fallback.FallbackContactModel`). Counted like
+        :meth:`loads`."""
         q = np.asarray(pose, dtype=np.float64)
         if q.shape != (6,) or not np.isfinite(q).all():
             q = validate_pose(pose)  # raises PoseError with the documented message
@@ -250,14 +264,14 @@ class SurrogateContactModel(ContactModel):
         self.out_of_box_count += not inside
         sd = self._process_sd * np.sqrt(var)
         if calibrated and stored and int(stored.get("neighbours", -1)) == count:
-            sd = sd * np.array([float(stored.get(n, 1.0)) for n in LOAD_NAMES_6])
+            sd = self.calibrated_sd(sd, include_noise=include_noise, fast=True)
         return out, sd, bool(inside)
 
     @property
     def fast_sd_scale(self) -> dict:
-        """{load name: factor (-)} applied to the local estimate of :meth:`loads_with_sd` (1 for
-        a model not refined: the raw, conservative estimate), plus ``neighbours``: the count it
-        was calibrated with."""
+        """{load name: factor (-)} of the fast estimate's calibration (:meth:`loads_with_sd`; 1
+        for a model not refined: the raw, conservative estimate), plus ``neighbours``: the
+        count it was calibrated with."""
         stored = self.meta.get("fast_sd_scale") or {}
         return {"neighbours": int(stored.get("neighbours", LOCAL_SD_NEIGHBOURS)),
                 **{n: float(stored.get(n, 1.0)) for n in LOAD_NAMES_6}}
@@ -269,8 +283,15 @@ class SurrogateContactModel(ContactModel):
         return {n: float(stored.get(n, 1.0)) for n in LOAD_NAMES_6}
 
     @property
+    def sd_noise(self) -> dict:
+        """{load name: N or N·mm}: the noise floor of :meth:`load_sd`'s error model (the EF
+        model's own roughness between nearby poses; 0 for a model not refined)."""
+        stored = self.meta.get("sd_noise") or {}
+        return {n: float(stored.get(n, 0.0)) for n in LOAD_NAMES_6}
+
+    @property
     def sd_calibration(self) -> str:
-        """How :meth:`load_sd` is scaled: "ef-check" (factors fitted to EF checks at the
+        """How :meth:`load_sd` is scaled: "ef-check" (error model fitted to EF checks at the
         model's own trajectory when it was refined) or "none" (the raw Kriging sd)."""
         return "ef-check" if self.meta.get("sd_scale") else "none"
 

@@ -22,11 +22,13 @@ surrogate visits" of Eskinazi & Fregly 2015's domain sampling, on the EF model r
    scales of a box-filling design are too long for the dense tube), and go to 1.
 
 The model returned is the round's whose check scored best (worst load RMSE / seed bound; a run
-that did not finish scores worst): a refit can make the next run worse. Its error estimate's
-calibration factor per load (``sd_scale``, stored in the model) is the RMS of EF-check error /
-Kriging sd of its own check: out-of-sample errors at the states that matter (its check states
-were not its training points; they lie midway between the baseline states added), not
-leave-one-out ones at the training points. The final check, at the
+that did not finish scores worst): a refit can make the next run worse. Its error estimates
+are calibrated on its own check (:func:`_calibration`: per load, error ~ N(0, noise^2 + (scale
+x sd)^2) by maximum likelihood; ``sd_scale``, ``sd_noise`` for the full Kriging sd,
+``fast_sd_scale``, ``fast_sd_noise`` for the fast local one, stored in the model):
+out-of-sample errors at the states that matter (its check states were not its training points;
+they lie midway between the baseline states added), not leave-one-out ones at the training
+points. The final check, at the
 states of the final model's own runs, is reported as the independent one (its states were not
 training points).
 
@@ -38,6 +40,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -55,7 +58,10 @@ LOAD_NAMES = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
 # The seed's RMSE bounds per load (study/bounds.py holds the whole table; the surrogate layer
 # may not import the study layer): 3 N, 110 N·mm.
 SEED_RMSE_BOUND = {"Fx": 3.0, "Fy": 3.0, "Fz": 3.0, "Tx": 110.0, "Ty": 110.0, "Tz": 110.0}
+# ... and its maximum-error bounds: 15 N, 250 N·mm.
+SEED_MAX_BOUND = {"Fx": 15.0, "Fy": 15.0, "Fz": 15.0, "Tx": 250.0, "Ty": 250.0, "Tz": 250.0}
 STORE_NAME = "refine_store.npz"
+CALIBRATION_KEYS = ("sd_scale", "sd_noise", "fast_sd_scale", "fast_sd_noise")
 REFITS = ("fixed", "optimise")
 
 
@@ -330,14 +336,49 @@ def _save_store(path: Path, fingerprint: str, rounds: list) -> None:
 
 
 def _calibration(check: dict) -> dict:
-    """sd_scale per load: RMS of error / raw Kriging sd over a check of a model (its
-    out-of-sample errors at the states its run visited)."""
-    out = {}
+    """The error model of an estimate fitted to a check of a model (its out-of-sample errors
+    at the states its run visited): per load, error ~ N(0, noise^2 + (scale x sd_raw)^2), by
+    maximum likelihood. ``noise`` (N, N·mm) is the part no training point removes: the EF
+    model's own roughness between nearby poses (element-scale jumps), which an interpolating
+    Kriging cannot know; ``scale`` (-) calibrates the Kriging sd. Returns {"scale": {load: -},
+    "noise": {load: N or N·mm}} (scale 1, noise 0 where a load has no finite errors)."""
+    from scipy.optimize import minimize
+
+    scale, noise = {}, {}
     for j, name in enumerate(LOAD_NAMES):
-        z = (check["ef"][:, j] - check["surrogate"][:, j]) / np.maximum(check["sd_raw"][:, j], 1e-300)
-        z = z[np.isfinite(z)]
-        out[name] = float(np.sqrt(np.mean(z * z))) if z.size else 1.0
-    return out
+        e = check["ef"][:, j] - check["surrogate"][:, j]
+        sd = check["sd_raw"][:, j]
+        ok = np.isfinite(e) & np.isfinite(sd)
+        e, sd = e[ok], sd[ok]
+        if not e.size or not np.any(e):
+            scale[name], noise[name] = 1.0, 0.0
+            continue
+        spread = float(np.sqrt(np.mean(e * e)))
+        floor = 1e-9 * spread  # keeps the variance positive where an error is exactly 0
+
+        def nll(p):
+            var = np.exp(2.0 * p[0]) + np.exp(2.0 * p[1]) * sd * sd + floor * floor
+            return 0.5 * float(np.sum(np.log(var) + e * e / var))
+
+        rms_z = float(np.sqrt(np.mean((e / np.maximum(sd, floor)) ** 2)))
+        starts = ([math.log(0.5 * spread), math.log(max(rms_z, 1e-12))], [math.log(spread), 0.0])
+        best = min((minimize(nll, x0, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-8})
+                    for x0 in starts), key=lambda r: r.fun)
+        noise[name], scale[name] = float(math.exp(best.x[0])), float(math.exp(best.x[1]))
+    return {"scale": scale, "noise": noise}
+
+
+def _calibration_meta(check: dict, fast_sd_raw=None) -> dict:
+    """The model metadata of the calibrations of the full estimate (``sd_scale``, ``sd_noise``)
+    and, given its raw values at the check's states, of the fast one (``fast_sd_scale`` with
+    the neighbour count, ``fast_sd_noise``)."""
+    full = _calibration(check)
+    meta = {"sd_scale": full["scale"], "sd_noise": full["noise"]}
+    if fast_sd_raw is not None:
+        fast = _calibration({**check, "sd_raw": fast_sd_raw})
+        meta.update({"fast_sd_scale": {"neighbours": LOCAL_SD_NEIGHBOURS, **fast["scale"]},
+                     "fast_sd_noise": fast["noise"]})
+    return meta
 
 
 def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSettings, out_dir, kw: dict,
@@ -363,7 +404,7 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     training = {k: np.asarray(v) for k, v in model.training.items()}
     training.setdefault("indices", np.arange(len(training["poses"])))
     training["outputs"] = _outputs(training["poses"], training["loads"])
-    base_meta = {k: v for k, v in model.meta.items() if k not in ("sd_scale", "fast_sd_scale")}
+    base_meta = {k: v for k, v in model.meta.items() if k not in CALIBRATION_KEYS}
     model.meta = base_meta
     rounds, t0, best = [], time.perf_counter(), None
     n_base = 0
@@ -394,7 +435,7 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         sur = np.array([model.loads(p) for p in poses]).reshape(-1, 6)
         sd_raw = model.load_sd(poses, sur, calibrated=False) if len(poses) else np.empty((0, 6))
         check = {"poses": poses, "ef": ef, "surrogate": sur, "sd_raw": sd_raw}
-        stats = _check_stats({**check, "sd": sd_raw * np.array([model.sd_scale[n] for n in LOAD_NAMES])})
+        stats = _check_stats({**check, "sd": model.calibrated_sd(sd_raw)})
         entry = {"round": k, "runs": notes, "n_states": int(len(poses)), "check": stats}
         rounds.append(entry)
         score = _score(stats, results)
@@ -411,15 +452,14 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
             stop_reason = "no loaded state to add"
             break
         training = _append(training, new)
-        model = _refit(model, training, space, settings, kw, {"sd_scale": _calibration(check)}, executor)
+        model = _refit(model, training, space, settings, kw, _calibration_meta(check), executor)
         bar.update(1)
     bar.close()
     # The round whose model checked best (a refit can make the next run worse: on DM, round 1's
     # run was), with its error estimate calibrated on its own check.
     _, chosen_round, model, check = best
     fast = np.array([model.loads_with_sd(p, calibrated=False)[1] for p in check["poses"]]).reshape(-1, 6)
-    model.meta = {**model.meta, "sd_scale": _calibration(check),
-                  "fast_sd_scale": {"neighbours": LOCAL_SD_NEIGHBOURS, **_calibration({**check, "sd_raw": fast})}}
+    model.meta = {**model.meta, **_calibration_meta(check, fast)}
     report = {"settings": settings.to_dict(), "rounds": rounds, "stop": stop_reason, "chosen_round": chosen_round,
               "n_baseline_states_added": n_base, "n_tube_points_added": n_tube,
               "n_training_after": int(len(model.training["poses"])), "refine_s": time.perf_counter() - t0,
