@@ -116,3 +116,26 @@ def test_fallback_tolerances_and_bad_values():
             fallback_tolerance(bad)
     with pytest.raises(ValueError, match="unknown load"):
         fallback_tolerance({"Fq": 1.0})
+
+
+def test_a_recording_fallback_keeps_what_it_sent_to_ef(surrogate):
+    baseline, model = surrogate
+    fb = FallbackContactModel(model, MODEL, tolerance=1e-12, record=True)  # everything falls back
+    P = baseline.pose[::40]
+    for p in P:
+        fb.loads(p)
+    poses, loads = fb.recorded()
+    np.testing.assert_array_equal(poses, P)
+    np.testing.assert_array_equal(loads, [MODEL.loads(p) for p in P])
+    assert FallbackContactModel(model, MODEL).recorded()[0].shape == (0, 6)
+
+
+def test_farthest_points_collapse_near_duplicates():
+    from kneesim.surrogate.refine import _farthest_points
+
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(0, 1, (5, 6))
+    X = np.repeat(centres, 40, axis=0) + rng.normal(0, 1e-6, (200, 6))  # 5 clusters of 40
+    pick = _farthest_points(X, 5)
+    assert len(pick) == 5 and len(set(pick // 40)) == 5  # one per cluster
+    assert len(_farthest_points(X, 500)) == 200

@@ -44,10 +44,14 @@ def _ef_check_lines(report: dict) -> list[str]:
         lines += ["", "## Refinement (infill where the surrogate's simulation goes)", "",
                   f"Stopped: {ref.get('stop')}; training points after: {report.get('n_training')}.", ""]
         if ref.get("rounds"):
-            lines += ["| round | states checked | added | " + " | ".join(f"RMSE {n}" for n in _LOADS) + " |",
-                      "| --- | --- | --- | " + " | ".join("---" for _ in _LOADS) + " |"]
+            lines += ["| round | states checked | added (from fallback) | fallback run: EF queries | "
+                      + " | ".join(f"RMSE {n}" for n in _LOADS) + " |",
+                      "| --- | --- | --- | --- | " + " | ".join("---" for _ in _LOADS) + " |"]
             for r in ref["rounds"]:
-                lines.append(f"| {r['round']} | {r['n_states']} | {r.get('n_added', 0)} | "
+                fb = r.get("fallback_run")
+                fb_text = f"{fb['fallbacks']} of {fb['queries']}" if fb else "-"
+                lines.append(f"| {r['round']} | {r['n_states']} | {r.get('n_added', 0)} ({r.get('n_added_from_fallback', 0)}) | "
+                             f"{fb_text} | "
                              + " | ".join(_fmt(r["rmse"][n]) if r["rmse"][n] is not None else "-" for n in _LOADS) + " |")
     check = report.get("ef_check_at_surrogate_states")
     if check:

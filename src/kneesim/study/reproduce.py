@@ -307,6 +307,7 @@ def _refinement_summary(refinement: dict | None) -> dict | None:
     if refinement is None:
         return None
     rounds = [{"round": r["round"], "n_states": r["n_states"], "n_added": r.get("n_added", 0),
+               "n_added_from_fallback": r.get("n_added_from_fallback", 0), "fallback_run": r.get("fallback_run"),
                "rmse": {n: v["rmse"] for n, v in r["check"].items()}, "runs": r["runs"]}
               for r in refinement.get("rounds", [])]
     return {"stop": refinement.get("stop"), "rounds": rounds, "n_training_after": refinement.get("n_training_after"),

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from kneesim.contact.base import ContactModel, as_contact_model
-from kneesim.surrogate.refine import LOAD_NAMES, SEED_MAX_BOUND
+from kneesim.surrogate.targets import LOAD_NAMES, SEED_MAX_BOUND
 
 __all__ = ["FallbackContactModel", "fallback_tolerance"]
 
@@ -60,19 +60,22 @@ class FallbackContactModel(ContactModel):
     factor (-) on half the seed max-error bound per load (1.0: 7.5 N, 125 N·mm) or {load: N or N·mm}
     (:func:`fallback_tolerance`); neighbours: the local estimate's count (None: the one the
     surrogate was calibrated with); outside: also fall back for queries outside the training
-    boxes or at a surrogate lift-off (default True).
+    boxes or at a surrogate lift-off (default True); record: keep every fallen-back query's pose
+    and fallback loads (:meth:`recorded`: the refinement adds them as training points).
 
     ``loads(pose)``: (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at pose (6,) [mm, deg].
     ``statistics()``: running counts ``queries``, ``fallbacks``, ``fallbacks_outside_box``,
     ``fallbacks_above_tolerance`` and per load ``above_tolerance_<name>``.
     """
 
-    def __init__(self, surrogate, fallback, tolerance=1.0, neighbours: int | None = None, outside: bool = True):
+    def __init__(self, surrogate, fallback, tolerance=1.0, neighbours: int | None = None, outside: bool = True,
+                 record: bool = False):
         self.surrogate = surrogate
         self.fallback = as_contact_model(fallback)
         self.tolerance = fallback_tolerance(tolerance)
         self.neighbours = neighbours
         self.outside = bool(outside)
+        self._recorded = [] if record else None
         self._counts = {"queries": 0, "fallbacks": 0, "fallbacks_outside_box": 0, "fallbacks_above_tolerance": 0,
                         **{f"above_tolerance_{n}": 0 for n in LOAD_NAMES}}
 
@@ -95,7 +98,16 @@ class FallbackContactModel(ContactModel):
         else:
             return loads
         c["fallbacks"] += 1
-        return np.asarray(self.fallback.loads(pose), dtype=float)
+        out = np.asarray(self.fallback.loads(pose), dtype=float)
+        if self._recorded is not None:
+            self._recorded.append((np.array(pose, dtype=float), out.copy()))
+        return out
+
+    def recorded(self) -> tuple[np.ndarray, np.ndarray]:
+        """(poses (m, 6) [mm, deg], fallback loads (m, 6) [N, N·mm]) of every query that fell
+        back, in order (empty unless made with ``record=True``)."""
+        rows = self._recorded or []
+        return (np.array([p for p, _ in rows]).reshape(-1, 6), np.array([L for _, L in rows]).reshape(-1, 6))
 
     def statistics(self) -> dict:
         return dict(self._counts)

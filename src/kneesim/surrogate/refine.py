@@ -51,15 +51,10 @@ import numpy as np
 from kneesim.contact.base import LayerPenetrationError
 from kneesim.surrogate.model import LOCAL_SD_NEIGHBOURS
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
+from kneesim.surrogate.targets import LOAD_NAMES, SEED_MAX_BOUND, SEED_RMSE_BOUND  # noqa: F401 - re-exported
 
 __all__ = ["RefineSettings", "ef_check", "refine_surrogate"]
 
-LOAD_NAMES = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
-# The seed's RMSE bounds per load (study/bounds.py holds the whole table; the surrogate layer
-# may not import the study layer): 3 N, 110 N·mm.
-SEED_RMSE_BOUND = {"Fx": 3.0, "Fy": 3.0, "Fz": 3.0, "Tx": 110.0, "Ty": 110.0, "Tz": 110.0}
-# ... and its maximum-error bounds: 15 N, 250 N·mm.
-SEED_MAX_BOUND = {"Fx": 15.0, "Fy": 15.0, "Fz": 15.0, "Tx": 250.0, "Ty": 250.0, "Tz": 250.0}
 STORE_NAME = "refine_store.npz"
 CALIBRATION_KEYS = ("sd_scale", "sd_noise", "fast_sd_scale", "fast_sd_noise")
 REFITS = ("fixed", "optimise")
@@ -84,7 +79,11 @@ class RefineSettings:
     inverse-model input). state_margin: states with an input (Fy, Tx, xt, zt, yr, zr) or output
     (Fx, Fz, Ty, Tz, yt, xr) more than this fraction of its baseline range outside that range
     are not added (a run that diverged: its far states would only stretch the models' boxes).
-    refit: "fixed" (length scales kept, in physical units) or "optimise"."""
+    refit: "fixed" (length scales kept, in physical units) or "optimise". fallback_points: per
+    round, also simulate each run with the EF fallback (:class:`kneesim.surrogate.fallback.FallbackContactModel`
+    at ``fallback_tolerance``) and add up to this many of the states where it fell back, spread
+    by farthest-point selection (their EF loads come with the run): where the model's own
+    error estimate says it lacks data, on a path that EF keeps physical (0: off)."""
 
     rounds: int = 6
     baseline_states: int = 100
@@ -96,6 +95,8 @@ class RefineSettings:
     min_axial_n: float = 5.0
     state_margin: float = 0.5
     refit: str = "optimise"
+    fallback_points: int = 100
+    fallback_tolerance: float = 1.0
 
     def __post_init__(self):
         if int(self.rounds) != self.rounds or self.rounds < 0:
@@ -112,6 +113,10 @@ class RefineSettings:
             raise ValueError(f"RefineSettings: samples_per_run must be an integer >= 2, got {self.samples_per_run!r}")
         if not (np.isfinite(self.tolerance) and self.tolerance > 0):
             raise ValueError(f"RefineSettings: tolerance must be > 0, got {self.tolerance!r}")
+        if int(self.fallback_points) != self.fallback_points or self.fallback_points < 0:
+            raise ValueError(f"RefineSettings: fallback_points must be an integer >= 0, got {self.fallback_points!r}")
+        if not (np.isfinite(self.fallback_tolerance) and self.fallback_tolerance > 0):
+            raise ValueError(f"RefineSettings: fallback_tolerance must be > 0, got {self.fallback_tolerance!r}")
         if self.refit not in REFITS:
             raise ValueError(f"RefineSettings: refit must be one of {REFITS}, got {self.refit!r}")
 
@@ -190,6 +195,48 @@ def _simulate_runs(model, runs: list, progress: bool) -> tuple[list, list]:
         results.append(r)
         notes.append(r.status if r.status == "ok" else f"{r.status}: {r.message}")
     return results, notes
+
+
+def _fallback_states(model, ef_model, runs: list, settings: RefineSettings, space) -> tuple[dict, dict]:
+    """The states where ``model`` fell back to ``ef_model`` in runs with the EF fallback, as a
+    check-like {poses, ef} of at most ``settings.fallback_points`` of them (farthest-point
+    selection in the pose scaled by the design space's ranges), and notes {queries, fallbacks,
+    runs}."""
+    from kneesim.dynamics.simulate import SimulationError, simulate
+    from kneesim.surrogate.fallback import FallbackContactModel
+
+    poses, loads, notes = [], [], {"queries": 0, "fallbacks": 0, "runs": []}
+    for run in runs:
+        fb = FallbackContactModel(model, ef_model, settings.fallback_tolerance, record=True)
+        try:
+            r = simulate(fb, progress=False, **run)
+            notes["runs"].append(r.status)
+        except (SimulationError, LayerPenetrationError) as exc:
+            notes["runs"].append(f"stopped: {exc}")
+        P, L = fb.recorded()
+        poses.append(P)
+        loads.append(L)
+        notes["queries"] += fb.statistics()["queries"]
+        notes["fallbacks"] += fb.statistics()["fallbacks"]
+    P, L = np.concatenate(poses), np.concatenate(loads)
+    if len(P) > settings.fallback_points:
+        ranges = np.array([max(space.ranges[n][1] - space.ranges[n][0], 1e-9)
+                           for n in ("xt", "yt", "zt", "xr", "yr", "zr")])
+        pick = _farthest_points(P / ranges, settings.fallback_points)
+        P, L = P[pick], L[pick]
+    return {"poses": P, "ef": L}, notes
+
+
+def _farthest_points(X: np.ndarray, k: int) -> np.ndarray:
+    """Indices of k rows of X (m, d) by greedy farthest-point selection, from row 0 (the
+    fallbacks' many near-duplicates - Newton iterations, Jacobian columns - collapse to one)."""
+    chosen = [0]
+    d2 = np.sum((X - X[0]) ** 2, axis=1)
+    for _ in range(1, min(k, len(X))):
+        i = int(np.argmax(d2))
+        chosen.append(i)
+        d2 = np.minimum(d2, np.sum((X - X[i]) ** 2, axis=1))
+    return np.array(chosen)
 
 
 def _check_rows(n_rows: int, k: int) -> np.ndarray:
@@ -447,6 +494,11 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         if k == settings.rounds:
             break
         new = _new_points(check, settings, space)
+        if settings.fallback_points:
+            states, entry["fallback_run"] = _fallback_states(model, ef_model, runs, settings, space)
+            extra = _new_points(states, settings, space)
+            entry["n_added_from_fallback"] = int(len(extra["poses"]))
+            new = {key: np.concatenate([new[key], extra[key]]) for key in new}
         entry["n_added"] = int(len(new["poses"]))
         if not len(new["poses"]):
             stop_reason = "no loaded state to add"
