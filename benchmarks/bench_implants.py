@@ -2,13 +2,14 @@
 
 Usage:
     python benchmarks/bench_implants.py [--out DIR] [--implants builtin,dm,ultracongruent,flat,medial-pivot]
-                                        [--method refined|seed] [--workers 2]
+                                        [--method refined|seed] [--workers 2] [--fallback 1]
 
 For each implant: ``reproduce`` into OUT/<implant> (finished stages are reused: delete a folder
 for a fresh timing), then one table row: the 24 seed figures as error / bound (< 1 meets it),
 how many are met, the build's wall time, EF and surrogate cycle CPU and the speed-up (timed in
 the same run, same solver), and the EF check at the surrogate's own states. Writes
-OUT/implants.json and prints a Markdown table. DM needs ../shared/data/grand_challenge_dm/.
+OUT/implants.json and prints a Markdown table; with ``--fallback FACTOR`` also the run with the EF
+fallback (figures met, queries sent to EF, speed-up). DM needs ../shared/data/grand_challenge_dm/.
 Timings on a shared 2-core machine move with the other jobs on it.
 """
 
@@ -21,7 +22,7 @@ from pathlib import Path
 DM = Path(__file__).resolve().parents[2] / "shared" / "data" / "grand_challenge_dm"
 
 
-def _settings(name: str, method: str):
+def _settings(name: str, method: str, fallback=None):
     from kneesim.contact.spec import ContactSpec, ImplantSpec
     from kneesim.geometry.parametric import VARIANTS
     from kneesim.study.reproduce import StudySettings
@@ -34,7 +35,7 @@ def _settings(name: str, method: str):
                               insert=str(DM / "tibial_insert_contact.stl"), units="m", seat=True, axes="-x,+y,-z")
     else:
         implant = ImplantSpec(params=dict(VARIANTS[name]))
-    return StudySettings(contact=ContactSpec(implant=implant), build=build)
+    return StudySettings(contact=ContactSpec(implant=implant), build=build, fallback_tolerance=fallback)
 
 
 def _row(name: str, report: dict) -> dict:
@@ -48,7 +49,9 @@ def _row(name: str, report: dict) -> dict:
             "speedup": report["speedup"], "complete": report["surrogate_simulation"]["complete"],
             "n_training": report.get("n_training"),
             "ef_check_rmse": {n: s["rmse"] for n, s in (check.get("per_load") or {}).items()},
-            "ef_check_within_2sd": check.get("within_2sd_all")}
+            "ef_check_within_2sd": check.get("within_2sd_all"),
+            "fallback": None if not report.get("fallback") else {
+                k: report["fallback"][k] for k in ("figures_met", "fallback_fraction", "speedup", "status")}}
 
 
 def main() -> None:
@@ -57,6 +60,7 @@ def main() -> None:
     ap.add_argument("--implants", default="builtin,dm,ultracongruent,flat,medial-pivot")
     ap.add_argument("--method", choices=("refined", "seed"), default="refined")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--fallback", type=float, default=None, help="also run with the EF fallback at this factor")
     args = ap.parse_args()
     from kneesim.study.reproduce import reproduce
 
@@ -66,17 +70,25 @@ def main() -> None:
             print(f"skipping dm: {DM} not found")
             continue
         print(f"== {name}", flush=True)
-        report = reproduce(args.out / name, _settings(name, args.method), workers=args.workers, progress=False)
+        report = reproduce(args.out / name, _settings(name, args.method, args.fallback), workers=args.workers, progress=False)
         rows.append(_row(name, report))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "implants.json").write_text(json.dumps(rows, indent=1))
     cols = sorted({c for r in rows for c in r["ratios"]}, key=lambda c: (c.split(":")[0] != "rmse", c))
-    print("\n| implant | met | build s | EF s | surrogate s | speed-up | " + " | ".join(cols) + " |")
-    print("| --- " * (6 + len(cols)) + "|")
+    print("\n| implant | met | build s | EF s | surrogate s | speed-up | points | with fallback: met, to EF, speed-up | "
+          + " | ".join(cols) + " |")
+    print("| --- " * (8 + len(cols)) + "|")
     for r in rows:
         sp = "-" if r["speedup"] is None else f"{r['speedup']:.0f}x"
+        fb = r["fallback"]
+        if fb is None:
+            fb_text = "-"
+        else:
+            fb_sp = "-" if fb["speedup"] is None else f"{fb['speedup']:.1f}x"
+            fb_text = f"{fb['figures_met']}/24, {100 * (fb['fallback_fraction'] or 0):.1f} %, {fb_sp}"
         print(f"| {r['implant']} | {r['met']}/{r['of']} | {r['build_s']:.0f} | {r['ef_cycle_s']:.2f} | "
-              f"{r['surrogate_cycle_s'] * 1e3:.1f} ms | {sp} | " + " | ".join(f"{r['ratios'][c]:.2f}" for c in cols) + " |")
+              f"{r['surrogate_cycle_s'] * 1e3:.1f} ms | {sp} | {r['n_training']} | {fb_text} | "
+              + " | ".join(f"{r['ratios'][c]:.2f}" for c in cols) + " |")
 
 
 if __name__ == "__main__":

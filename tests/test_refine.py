@@ -125,7 +125,7 @@ def test_ef_check_statistics_are_those_of_its_arrays(built):
 
 def test_bad_refine_settings_are_refused():
     for bad in ({"rounds": -1}, {"samples_per_run": 1}, {"tolerance": 0.0}, {"refit": "sometimes"},
-                {"baseline_states": 2.5}):
+                {"baseline_states": 2.5}, {"fallback_points": -1}, {"fallback_tolerance": 0.0}, {"fallback_above": -1.0}):
         with pytest.raises(ValueError, match="RefineSettings"):
             RefineSettings(**bad)
     with pytest.raises(ValueError, match="method"):

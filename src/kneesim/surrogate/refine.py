@@ -83,7 +83,11 @@ class RefineSettings:
     round, also simulate each run with the EF fallback (:class:`kneesim.surrogate.fallback.FallbackContactModel`
     at ``fallback_tolerance``) and add up to this many of the states where it fell back, spread
     by farthest-point selection (their EF loads come with the run): where the model's own
-    error estimate says it lacks data, on a path that EF keeps physical (0: off)."""
+    error estimate says it lacks data, on a path that EF keeps physical (0: off) - in the rounds
+    whose plain run failed or checked worse than ``fallback_above`` x the seed RMSE bound (a run
+    that far off visits states no simulation should; closer, the plain run's own states teach
+    more per point, and on DM, whose EF is rough, the extra points made the surrogate rough:
+    twice the integrator steps, build past 10 min)."""
 
     rounds: int = 6
     baseline_states: int = 100
@@ -97,6 +101,7 @@ class RefineSettings:
     refit: str = "optimise"
     fallback_points: int = 100
     fallback_tolerance: float = 1.0
+    fallback_above: float = 10.0
 
     def __post_init__(self):
         if int(self.rounds) != self.rounds or self.rounds < 0:
@@ -115,6 +120,8 @@ class RefineSettings:
             raise ValueError(f"RefineSettings: tolerance must be > 0, got {self.tolerance!r}")
         if int(self.fallback_points) != self.fallback_points or self.fallback_points < 0:
             raise ValueError(f"RefineSettings: fallback_points must be an integer >= 0, got {self.fallback_points!r}")
+        if not (self.fallback_above >= 0):
+            raise ValueError(f"RefineSettings: fallback_above must be >= 0, got {self.fallback_above!r}")
         if not (np.isfinite(self.fallback_tolerance) and self.fallback_tolerance > 0):
             raise ValueError(f"RefineSettings: fallback_tolerance must be > 0, got {self.fallback_tolerance!r}")
         if self.refit not in REFITS:
@@ -494,7 +501,7 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         if k == settings.rounds:
             break
         new = _new_points(check, settings, space)
-        if settings.fallback_points:
+        if settings.fallback_points and score >= settings.fallback_above:
             states, entry["fallback_run"] = _fallback_states(model, ef_model, runs, settings, space)
             extra = _new_points(states, settings, space)
             entry["n_added_from_fallback"] = int(len(extra["poses"]))
