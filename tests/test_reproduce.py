@@ -262,3 +262,15 @@ def test_the_fallback_run_reuses_the_study_and_counts_what_went_to_ef(study, tmp
 def test_cli_refuses_a_non_positive_fallback_factor(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path / "x"), "--fallback", "0"]) == 2
     assert "--fallback" in capsys.readouterr().err
+
+
+def test_cli_simulate_with_the_ef_fallback_counts_it(study, tmp_path, capsys):
+    out, _ = study
+    code = main(["simulate", "--contact", "surrogate", "--surrogate", str(out / "surrogate_model"), "--fallback", "0.5",
+                 "--out", str(tmp_path / "run"), "--quiet"])
+    printed = capsys.readouterr().out
+    assert code == 0
+    stats = json.loads((tmp_path / "run" / "summary.json").read_text())["settings"]["contact_model_statistics"]
+    assert stats["queries"] > 0 and f"EF fallback: {stats['fallbacks']} of {stats['queries']} queries" in printed
+    assert main(["simulate", "--fallback", "1", "--out", str(tmp_path / "ef")]) == 2  # EF has nothing to fall back from
+    assert "only used with --contact surrogate" in capsys.readouterr().err

@@ -32,6 +32,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--contact", choices=("ef", "surrogate"), default="ef", help="contact model (default ef)")
     p.add_argument("--surrogate", type=Path, default=None, help="surrogate model file (with --contact surrogate)")
     add_implant_arguments(p)
+    p.add_argument("--fallback", type=float, default=None, metavar="FACTOR",
+                   help="with --contact surrogate: queries whose error estimate exceeds FACTOR x half the seed "
+                        "max-error bound (1: 7.5 N, 125 N·mm), or outside its training box, go to the EF model "
+                        "the surrogate was built from (rebuilt from MODEL's recorded recipe); summary.json counts them")
     p.add_argument("--profile", type=Path, default=None,
                    help="load-profile CSV (percent_cycle, flexion_deg, axial_force_N, ap_force_N, ie_torque_Nm)")
     p.add_argument("--restraint", default="iso2009", choices=("iso2009", "iso2002", "none"),
@@ -62,9 +66,15 @@ def _contact_model(args):
         except ImportError as exc:
             raise CliError(f"the surrogate contact model is not available in this installation ({exc})") from exc
         try:
-            return load_surrogate(args.surrogate), {"contact": "surrogate", "surrogate": str(args.surrogate)}
+            surrogate = load_surrogate(args.surrogate)
         except (OSError, ValueError) as exc:
             raise CliError(f"--surrogate {args.surrogate}: {exc}") from exc
+        info = {"contact": "surrogate", "surrogate": str(args.surrogate)}
+        if args.fallback is None:
+            return surrogate, info
+        return _with_fallback(surrogate, args), {**info, "fallback_factor": args.fallback}
+    if args.fallback is not None:
+        raise CliError("--fallback is only used with --contact surrogate (it falls back from the surrogate to EF)")
     if args.surrogate is not None:
         raise CliError("--surrogate is only used with --contact surrogate")
     from kneesim.contact.spec import build_contact_model, build_implant
@@ -76,6 +86,25 @@ def _contact_model(args):
                                            "implant": build_implant(spec).provenance}
     except (OSError, ValueError) as exc:
         raise CliError(str(exc)) from exc
+
+
+def _with_fallback(surrogate, args):
+    """The surrogate with the EF fallback, EF rebuilt from the contact recipe in its model.json."""
+    from kneesim.contact.spec import ContactSpec, build_contact_model
+    from kneesim.surrogate.fallback import FallbackContactModel
+
+    if not args.fallback > 0:
+        raise CliError(f"--fallback {args.fallback}: the factor on half the seed max-error bound must be > 0 (e.g. 1)")
+    recipe = surrogate.meta.get("contact")
+    if not recipe:
+        raise CliError(f"--fallback: {args.surrogate} records no EF contact recipe to fall back to "
+                       "(rebuild it with this version's kneesim reproduce or build-surrogate)")
+    try:
+        ef = build_contact_model(ContactSpec.from_dict(recipe))
+    except (OSError, ValueError) as exc:
+        raise CliError(f"--fallback: the EF model recorded in {args.surrogate} cannot be rebuilt ({exc}); are "
+                       "its mesh files still where they were?") from exc
+    return FallbackContactModel(surrogate, ef, args.fallback)
 
 
 def write_machine_csv(result, path) -> Path:
@@ -134,6 +163,10 @@ def run(args) -> int:
                       extra_files={"machine.csv": lambda path: write_machine_csv(result, path)})
     print(f"{result.status}: {len(result.time_s)} samples, {result.cpu_s:.2f} s CPU, "
           f"{result.rhs_evaluations} contact evaluations ({result.solver}); wrote {paths['trajectory'].parent}")
+    stats = result.settings.get("contact_model_statistics")
+    if stats and "fallbacks" in stats:
+        print(f"EF fallback: {stats['fallbacks']} of {stats['queries']} queries went to EF "
+              f"({stats['fallbacks_above_tolerance']} above the tolerance, {stats['fallbacks_outside_box']} outside the box)")
     if result.status != "ok":
         print(f"kneesim: {result.message}")
         return 1
