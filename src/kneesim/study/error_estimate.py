@@ -32,8 +32,9 @@ def surrogate_ef_check(surrogate, ef_model, result, tolerance=1.0) -> dict:
     estimate, "summary": JSON-able per-load stats, the number of states, how the estimate is
     calibrated, and the states above the fallback ``tolerance`` (:func:`fallback_tolerance`)}."""
     check = ef_check(surrogate, ef_model, result.pose)
-    fast = np.array([surrogate.loads_with_sd(p)[1] for p in check["poses"]]).reshape(-1, 6)
-    interp = np.array([surrogate.loads_with_sd(p, include_noise=False)[1] for p in check["poses"]]).reshape(-1, 6)
+    raw = np.array([surrogate.loads_with_sd(p, calibrated=False)[1] for p in check["poses"]]).reshape(-1, 6)
+    fast = surrogate.calibrated_sd(raw, fast=True)
+    interp = surrogate.calibrated_sd(raw, include_noise=False, fast=True)
     tol = fallback_tolerance(tolerance)
     above = interp > tol  # what the fallback decides on
     ok = np.isfinite(check["ef"])

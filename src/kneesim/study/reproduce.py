@@ -22,6 +22,7 @@ from kneesim.study.compare import compare
 from kneesim.study.error_estimate import surrogate_ef_check, write_ef_check
 from kneesim.study.figure import plot_figure1
 from kneesim.study.report import write_report_json, write_report_md
+from kneesim.surrogate.targets import LOAD_NAMES
 from kneesim.versions import package_versions
 
 STAGES = ("ef_simulation", "surrogate_build", "surrogate_simulation")
@@ -293,7 +294,7 @@ def _fallback_summary(ef_result, fb_result, fb_summary: dict, timing: dict, cpu:
     verdicts = check_against_seed(errors, speedup, complete)
     ratios = figure_ratios(errors)
     queries = stats.get("queries", 0)
-    return {"tolerance_N_Nmm": dict(zip(("Fx", "Fy", "Fz", "Tx", "Ty", "Tz"), fallback.tolerance.tolist())),
+    return {"tolerance_N_Nmm": dict(zip(LOAD_NAMES, fallback.tolerance.tolist())),
             "status": fb_result.status, "message": fb_result.message, "statistics": stats,
             "fallback_fraction": (stats.get("fallbacks", 0) / queries) if queries else None,
             "cpu_s": fb_cpu, "speedup": speedup, "rmse": errors["rmse"], "mae": errors["mae"],

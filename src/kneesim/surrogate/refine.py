@@ -49,9 +49,10 @@ from pathlib import Path
 import numpy as np
 
 from kneesim.contact.base import LayerPenetrationError
+from kneesim.geometry.pose import POSE_NAMES
 from kneesim.surrogate.model import LOCAL_SD_NEIGHBOURS
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
-from kneesim.surrogate.targets import LOAD_NAMES, SEED_MAX_BOUND, SEED_RMSE_BOUND  # noqa: F401 - re-exported
+from kneesim.surrogate.targets import LOAD_NAMES, SEED_RMSE_BOUND
 
 __all__ = ["RefineSettings", "ef_check", "refine_surrogate"]
 
@@ -223,12 +224,12 @@ def _fallback_states(model, ef_model, runs: list, settings: RefineSettings, spac
         P, L = fb.recorded()
         poses.append(P)
         loads.append(L)
-        notes["queries"] += fb.statistics()["queries"]
-        notes["fallbacks"] += fb.statistics()["fallbacks"]
+        stats = fb.statistics()
+        notes["queries"] += stats["queries"]
+        notes["fallbacks"] += stats["fallbacks"]
     P, L = np.concatenate(poses), np.concatenate(loads)
     if len(P) > settings.fallback_points:
-        ranges = np.array([max(space.ranges[n][1] - space.ranges[n][0], 1e-9)
-                           for n in ("xt", "yt", "zt", "xr", "yr", "zr")])
+        ranges = np.array([max(space.ranges[n][1] - space.ranges[n][0], 1e-9) for n in POSE_NAMES])
         pick = _farthest_points(P / ranges, settings.fallback_points)
         P, L = P[pick], L[pick]
     return {"poses": P, "ef": L}, notes
