@@ -336,6 +336,46 @@ def _correlation_gradient_general(code, u, w, ut, alpha, n, d, grad):
 
 
 @njit(cache=True, fastmath=_FASTMATH)
+def _kernel_vector6(code, u0, u1, u2, u3, u4, u5, ut, n, out):
+    """The kernel vector r (n,) into out for d = 6, from the scaled point's w_j u_j: one loop
+    per correlation code (the branch outside the loops, so that each vectorises)."""
+    r0, r1, r2 = ut[0:n], ut[n : 2 * n], ut[2 * n : 3 * n]
+    r3, r4, r5 = ut[3 * n : 4 * n], ut[4 * n : 5 * n], ut[5 * n : 6 * n]
+    if code == 0:
+        for i in range(n):
+            out[i] = _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+    elif code == 1:
+        for i in range(n):
+            out[i] = _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+    else:
+        for i in range(n):
+            out[i] = _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _kernel_vector(code, u, w, ut, n, d, out):
+    """The kernel vector r (n,) into out for any d, at the unit-box point u (d,) (w: the
+    record's length-scale weights), one input at a time."""
+    for i in range(n):
+        out[i] = 0.0
+    for j in range(d):
+        uw = u[j] * w[j]
+        row = ut[j * n : (j + 1) * n]
+        if code == 1:
+            for i in range(n):
+                out[i] += _distance_term(1, uw - row[i])
+        else:
+            for i in range(n):
+                out[i] += _distance_term(0, uw - row[i])
+    if code == 2:
+        for i in range(n):
+            out[i] = _correlation_value(2, out[i])
+    else:
+        for i in range(n):
+            out[i] = _correlation_value(0, out[i])
+
+
+@njit(cache=True, fastmath=_FASTMATH)
 def _predict_scaled(u, rec, scratch, out):
     """The K Kriging predictors of record ``rec`` at u (d,) in unit-box coordinates, into out
     (K,) (u is read, not written; scratch[:n + p + d] is overwritten).
@@ -387,33 +427,9 @@ def _predict_scaled(u, rec, scratch, out):
                 c[j] = 2.0 * c[j] - 1.0
             out[0] = acc + _trend_value(c, rec[o : o + p], parent, var, basis)
             return
-        if code == 0:
-            for i in range(n):
-                s[i] = _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
-        elif code == 1:
-            for i in range(n):
-                s[i] = _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
-        else:
-            for i in range(n):
-                s[i] = _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+        _kernel_vector6(code, u0, u1, u2, u3, u4, u5, ut, n, s)
     else:
-        for i in range(n):
-            s[i] = 0.0
-        for j in range(d):
-            uw = c[j] * w[j]
-            row = ut[j * n : (j + 1) * n]
-            if code == 1:
-                for i in range(n):
-                    s[i] += _distance_term(1, uw - row[i])
-            else:
-                for i in range(n):
-                    s[i] += _distance_term(0, uw - row[i])
-        if code == 2:
-            for i in range(n):
-                s[i] = _correlation_value(2, s[i])
-        else:
-            for i in range(n):
-                s[i] = _correlation_value(0, s[i])
+        _kernel_vector(code, c, w, ut, n, d, s)
     for j in range(d):
         c[j] = 2.0 * c[j] - 1.0
     for k in range(n_out):
@@ -509,29 +525,14 @@ def local_variance_record(x, rec, m):
     lower, inv_range, w = rec[o : o + d], rec[o + d : o + 2 * d], rec[o + 2 * d : o + 3 * d]
     o += 3 * d + 2 * p
     ut = rec[o : o + d * n]
-    a = np.empty(d)
+    u = np.empty(d)
     for j in range(d):
-        a[j] = (x[j] - lower[j]) * inv_range[j] * w[j]
+        u[j] = (x[j] - lower[j]) * inv_range[j]
     r = np.empty(n)
-    if d == 6:  # the code branch outside the loops, so that each loop vectorises
-        u0, u1, u2, u3, u4, u5 = a[0], a[1], a[2], a[3], a[4], a[5]
-        r0, r1, r2 = ut[0:n], ut[n : 2 * n], ut[2 * n : 3 * n]
-        r3, r4, r5 = ut[3 * n : 4 * n], ut[4 * n : 5 * n], ut[5 * n : 6 * n]
-        if code == 0:
-            for i in range(n):
-                r[i] = _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
-        elif code == 1:
-            for i in range(n):
-                r[i] = _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
-        else:
-            for i in range(n):
-                r[i] = _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+    if d == 6:
+        _kernel_vector6(code, u[0] * w[0], u[1] * w[1], u[2] * w[2], u[3] * w[3], u[4] * w[4], u[5] * w[5], ut, n, r)
     else:
-        for i in range(n):
-            s = 0.0
-            for j in range(d):
-                s += _distance_term(code, a[j] - ut[j * n + i])
-            r[i] = _correlation_value(code, s)
+        _kernel_vector(code, u, w, ut, n, d, r)
     m = min(m, n)
     # the m largest correlations, in decreasing order (a partition, then a sort of m)
     threshold = np.partition(r, n - m)[n - m]
