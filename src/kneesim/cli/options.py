@@ -116,3 +116,14 @@ IMPLANT_OPTIONS = ("variant", "femoral", "insert", "units", "axes", "seat", "mir
 def given_implant_options(args) -> list[str]:
     """The implant/EF options given on the command line, as ``--flag`` names."""
     return ["--" + k.replace("_", "-") for k in IMPLANT_OPTIONS if getattr(args, k) not in (None, False)]
+
+
+def check_fallback_factor(factor: float) -> None:
+    """CliError unless ``--fallback FACTOR`` is a valid tolerance factor
+    (:func:`kneesim.surrogate.fallback.fallback_tolerance`, one check for every command)."""
+    from kneesim.surrogate.fallback import fallback_tolerance  # numpy: imported only when asked
+
+    try:
+        fallback_tolerance(factor)
+    except ValueError as exc:
+        raise CliError(f"--fallback {factor}: {exc} (e.g. 1)") from exc

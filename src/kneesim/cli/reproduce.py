@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from kneesim.cli.main import CliError
-from kneesim.cli.options import add_implant_arguments, contact_spec_from_args
+from kneesim.cli.options import add_implant_arguments, check_fallback_factor, contact_spec_from_args
 from kneesim.cli.outputs import check_out, out_path
 
 
@@ -69,8 +69,8 @@ def run(args) -> int:
         build["max_fit_points"] = None
     elif args.refine_rounds is not None:
         build["refine"] = {"rounds": args.refine_rounds}
-    if args.fallback is not None and not args.fallback > 0:
-        raise CliError(f"--fallback {args.fallback}: the factor on half the seed max-error bound must be > 0 (e.g. 1)")
+    if args.fallback is not None:
+        check_fallback_factor(args.fallback)
     settings = StudySettings(
         contact=contact_spec_from_args(args),
         profile_csv=str(args.profile.resolve()) if args.profile else None,

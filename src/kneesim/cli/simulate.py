@@ -13,7 +13,8 @@ import csv
 from pathlib import Path
 
 from kneesim.cli.main import CliError
-from kneesim.cli.options import add_implant_arguments, contact_spec_from_args, given_implant_options
+from kneesim.cli.options import (add_implant_arguments, check_fallback_factor, contact_spec_from_args,
+                                 given_implant_options)
 from kneesim.cli.outputs import check_out, out_path
 
 
@@ -93,8 +94,7 @@ def _with_fallback(surrogate, args):
     from kneesim.contact.spec import ContactSpec, build_contact_model
     from kneesim.surrogate.fallback import FallbackContactModel
 
-    if not args.fallback > 0:
-        raise CliError(f"--fallback {args.fallback}: the factor on half the seed max-error bound must be > 0 (e.g. 1)")
+    check_fallback_factor(args.fallback)
     recipe = surrogate.meta.get("contact")
     if not recipe:
         raise CliError(f"--fallback: {args.surrogate} records no EF contact recipe to fall back to "

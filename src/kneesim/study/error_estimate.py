@@ -8,7 +8,7 @@ model took its own motion). Written as ``ef_check.csv`` (one row per state) and
 ``error_estimate.png`` (per load: |EF - surrogate| and 2 sd over the cycle), summarised in the
 report (per load RMSE, largest error, fraction within 2 sd). Also the fast local estimate
 the EF fallback decides on (``SurrogateContactModel.loads_with_sd``) and how many states it puts
-above the fallback tolerance (:func:`kneesim.surrogate.fallback.fallback_tolerance`, default the
+above the fallback tolerance (:func:`kneesim.surrogate.fallback.fallback_tolerance`, default
 half the seed max-error bound per load): the queries a fallback run would have sent to EF.
 """
 

@@ -39,7 +39,8 @@ class StudySettings:
     (solver, tolerances, samples per cycle). build: fields of
     :class:`kneesim.surrogate.build.BuildSettings`. fallback_tolerance: None (default), or run a
     further surrogate simulation with the EF fallback (:class:`kneesim.surrogate.fallback.FallbackContactModel`)
-    at this factor (-) on the seed RMSE bound per load, reported beside the plain one.
+    at this factor (-) on half the seed max-error bound per load (:func:`kneesim.surrogate.fallback.fallback_tolerance`),
+    reported beside the plain one.
     """
 
     contact: ContactSpec = field(default_factory=ContactSpec)
