@@ -334,3 +334,55 @@ def test_bad_settings_and_queries():
     with pytest.raises(ValueError, match="same input dimension"):
         KrigingStack([model, other])
     assert math.isfinite(model.predict_one(x[0]))
+
+
+def _shared_pair(n=300, seed=3, correlation="gaussian"):
+    X = sample(n, seed)
+    Y = np.column_stack([smooth(X), np.exp(0.3 * X[:, 0]) + X[:, 1] * X[:, 2]])
+    models, _ = K.fit_shared(X, Y, trend=2, correlation=correlation, n_starts=1)
+    return X, Y, models
+
+
+@pytest.mark.parametrize("correlation", ["gaussian", "matern52"])
+def test_compressed_predictor_converges_to_the_interpolant(correlation):
+    """compress_shared keeps fewer points as the tolerance grows and approaches the full
+    predictor as it shrinks; each output keeps its own trend and weights, one subset for all."""
+    X, Y, models = _shared_pair(correlation=correlation)
+    test = sample(400, 99)
+    full = np.column_stack([m.predict(test) for m in models])
+    sizes, errors = [], []
+    for tol in (1e-3, 1e-5, 1e-7):
+        small = K.compress_shared(models, tolerance=tol)
+        assert np.array_equal(small[0].X_, small[1].X_)  # one subset: still one kernel vector
+        sizes.append(small[0].X_.shape[0])
+        errors.append(np.max(np.abs(np.column_stack([m.predict(test) for m in small]) - full) / np.ptp(Y, axis=0)))
+    assert sizes[0] < sizes[1] <= sizes[2] <= X.shape[0]
+    assert sizes[0] < 0.5 * X.shape[0]
+    assert errors[2] < errors[1] < errors[0] < 5e-2  # within 5 % of the range at the coarsest
+    assert errors[2] < 5e-3
+
+
+def test_compressed_model_round_trip_packed_and_what_it_refuses():
+    X, Y, models = _shared_pair(n=200)
+    small = K.compress_shared(models, tolerance=1e-4)[0]
+    assert small.support_["n_data"] == 200 and small.support_["tolerance"] == 1e-4
+    test = sample(50, 7)
+    again = Kriging.from_dict(small.to_dict())
+    assert again.support_ == small.support_
+    np.testing.assert_array_equal(again.predict(test), small.predict(test))
+    np.testing.assert_allclose([small.predict_one(x) for x in test], small.predict(test), rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError, match="compressed model"):
+        small.predict_sd(test)
+    with pytest.raises(ValueError, match="compressed model"):
+        small.loo_residuals()
+    with pytest.raises(ValueError, match="already compressed"):
+        K.compress_shared([small])
+    other = Kriging(trend=1, theta=np.full(3, 0.5)).fit(X, Y[:, 0])
+    with pytest.raises(ValueError, match="does not share"):
+        K.compress_shared([models[0], other])
+    with pytest.raises(ValueError, match="tolerance"):
+        K.compress_shared(models, tolerance=0.0)
+    bad = small.to_dict()
+    bad["support"] = {"method": "x"}
+    with pytest.raises(ValueError, match="support"):
+        Kriging.from_dict(bad)

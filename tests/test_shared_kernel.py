@@ -56,7 +56,9 @@ def test_one_output_shared_theta_is_the_ordinary_fit_and_units_do_not_matter():
     theta1 = Kriging(trend=1, n_starts=2).shared_theta(x, Y[:, :1])
     np.testing.assert_allclose(theta1, alone.theta_, rtol=1e-3)
     at = Kriging(trend=1, theta=theta1).fit(x, Y[:, 0])
-    assert at.neg_log_likelihood_ == pytest.approx(alone.neg_log_likelihood_, rel=1e-7)
+    # at the optimum the likelihood is stationary: a 1e-3 difference in theta moves it by ~1e-5
+    # nats (5e-5 seen with numpy 2.4 / scipy 1.17, where L-BFGS-B stops at a slightly other point)
+    assert at.neg_log_likelihood_ == pytest.approx(alone.neg_log_likelihood_, abs=1e-3)
     theta = Kriging(trend=1, n_starts=2).shared_theta(x, Y)
     scaled = Kriging(trend=1, n_starts=2).shared_theta(x, Y * np.array([1e3, 1e-2, 7.0]))
     np.testing.assert_allclose(scaled, theta, rtol=1e-3)

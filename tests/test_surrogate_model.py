@@ -61,8 +61,14 @@ def test_reduced_pose_is_measured_from_the_reference_load_pose(built):
     fy_ref, tx_ref = model.reference_load
     z = np.array([[fy_ref, tx_ref, q[0], q[2], q[4], q[5]]])
     ref = q.copy()
-    ref[1] = model.inverse["yt"].predict(z)[0]
-    ref[3] = model.inverse["xr"].predict(z)[0]
+    ref[1] = model.reference["yt"].predict(z)[0]
+    ref[3] = model.reference["xr"].predict(z)[0]
+    # The reference stage is the inverse yt, xr compressed (BuildSettings.reference_tolerance):
+    # fewer points, nearly the same function.
+    for n, col in (("yt", 1), ("xr", 3)):
+        full, small = model.inverse[n], model.reference[n]
+        assert small.support_ is not None and small.X_.shape[0] < full.X_.shape[0]
+        assert abs(small.predict(z)[0] - full.predict(z)[0]) < 1e-2 * np.ptp(model.training["poses"][:, col])
     w = model.reduced_pose(ref)
     np.testing.assert_allclose(w[[1, 3]], 0.0, atol=1e-9)  # compiled vs numpy sums
     np.testing.assert_allclose(np.delete(w, [1, 3]), np.delete(ref, [1, 3]))
@@ -112,6 +118,9 @@ def test_save_load_round_trip(built, tmp_path):
     for a, b in zip(back.load_ratio_box, model.load_ratio_box):
         np.testing.assert_array_equal(a, b)
     assert back.reference_load == model.reference_load
+    for n in ("yt", "xr"):  # the compressed reference stage travels with the file
+        assert back.reference[n].support_ == model.reference[n].support_ is not None
+        np.testing.assert_array_equal(back.reference[n].X_, model.reference[n].X_)
     # older formats (no checksums; settings they lack would be defaulted) are refused
     old = _copy(out, tmp_path / "v2")
     doc = json.loads((old / MODEL_JSON).read_text())
@@ -202,6 +211,11 @@ def _edited(doc: dict, edit) -> dict:
     (lambda d: d["models"]["Fx"]["scalars"].update(trend=3.0), "'models.Fx.scalars.trend' has the wrong type"),
     (lambda d: d["models"]["Fx"]["scalars"].update(trend=2), "'models.Fx' was changed"),
     (lambda d: d["models"].pop("yt"), "missing key 'models.yt'"),
+    # format 5: the (compressed) reference stage is stored apart from the inverse models
+    (lambda d: d["models"].pop("xr_ref"), "missing key 'models.xr_ref'"),
+    (lambda d: d["models"]["yt_ref"].update(role="inverse"), "'models.yt_ref.role' must be 'reference'"),
+    (lambda d: d["models"]["yt_ref"]["scalars"].pop("support"), "missing key 'models.yt_ref.scalars.support'"),
+    (lambda d: d["models"]["yt_ref"]["scalars"].update(support=None), "'models.yt_ref' was changed"),
     (lambda d: d.update(load_ratio_box=None), "'load_ratio_box' was changed"),
     (lambda d: d["cv_table"]["Fy"][0].update(loo_rmse=0.0), "'cv_table' was changed"),
     (lambda d: d.pop("design_space"), "missing key 'design_space'"),

@@ -67,7 +67,7 @@ MAX_CANDIDATES = 100_000
 MAX_TRAINING_POINTS = 10_000
 # BuildSettings fields that change neither which static analyses run nor their start points.
 _NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
-                       "fit_initial_forward", "refine", "kernel_sharing", "max_fit_points")
+                       "fit_initial_forward", "refine", "kernel_sharing", "max_fit_points", "reference_tolerance")
 METHODS = ("refined", "seed")
 TUBE_STORE = "tube_store.jsonl"
 KERNEL_SHARING = ("none", "stage")
@@ -90,6 +90,13 @@ class BuildSettings:
     reference_load: fit the forward Fy, Tx models on the pose measured from the reference-load
     pose (mid-range Fy and Tx of the baseline; see :mod:`kneesim.surrogate.model`) - True by
     default because raw-pose forward models are ~20x less accurate; False: the raw pose.
+    reference_tolerance: the reference-load pose is a smooth change of coordinates, not a
+    prediction anyone reads, so its models (``yt``, ``xr`` at the reference load) are the
+    inverse ones compressed to the few points that span their kernel
+    (:func:`kneesim.surrogate.kriging.compress_shared` at this pivot tolerance; the forward
+    models are then fitted on the poses it reduces): a third of every load evaluation before,
+    a few percent after (docs/surrogate.md, "Reference stage"). None: the inverse models
+    themselves (the form of every build before).
     load_ratio_pad: keep the surrogate's loads physical outside its training data (no load at
     ``Fy <= 0``; loads per unit Fy clipped to the training set's range widened by this fraction
     of it; :func:`kneesim.surrogate.model.load_ratio_box`); None: no such limits.
@@ -130,6 +137,7 @@ class BuildSettings:
     static: StaticSettings = field(default_factory=StaticSettings)
     refine: RefineSettings = field(default_factory=RefineSettings)
     max_fit_points: int | None = 1200
+    reference_tolerance: float | None = 1e-4
     kernel_sharing: str = "stage"
     chunk_size: int = 4
     workers: int | None = None
@@ -153,6 +161,9 @@ class BuildSettings:
                              f"{MAX_TRAINING_POINTS} points per Kriging model (the study used 500)")
         if self.load_ratio_pad is not None and not (np.isfinite(self.load_ratio_pad) and self.load_ratio_pad >= 0):
             raise ValueError(f"BuildSettings.load_ratio_pad must be >= 0 or None, got {self.load_ratio_pad!r}")
+        if self.reference_tolerance is not None and not (0.0 < self.reference_tolerance < 1.0):
+            raise ValueError(f"BuildSettings.reference_tolerance must be in (0, 1) or None, got "
+                             f"{self.reference_tolerance!r}")
         if not (np.isfinite(self.margin) and self.margin >= 0):
             raise ValueError(f"BuildSettings.margin must be >= 0, got {self.margin!r}")
         bad = [t for t in self.trends if t not in (0, 1, 2, 3)]
@@ -281,6 +292,23 @@ def _fit_shared_outputs(jobs: dict, pairs, trends, executor, kw: dict, progress:
             chosen[name] = {**{k: row[k] for k in ("trend", "correlation", "loo_rmse", "shared_trend")},
                             "shared_with": list(g)}
     return models, tables, chosen
+
+
+def reference_models(inverse: dict, tolerance: float | None) -> dict | None:
+    """The reference-stage models {"yt", "xr"} from the fitted inverse ones
+    (``BuildSettings.reference_tolerance``): compressed together where they share one kernel,
+    each alone otherwise; None (tolerance None): the inverse models serve."""
+    if tolerance is None:
+        return None
+    from kneesim.surrogate.kriging import compress_shared
+    from kneesim.surrogate.kriging_packed import shares_kernel
+
+    yt, xr = inverse["yt"], inverse["xr"]
+    if shares_kernel(yt, xr):
+        yt, xr = compress_shared([yt, xr], tolerance)
+    else:
+        yt, xr = compress_shared([yt], tolerance)[0], compress_shared([xr], tolerance)[0]
+    return {"yt": yt, "xr": xr}
 
 
 def _input_box(X: np.ndarray, space: DesignSpace, columns) -> tuple[np.ndarray, np.ndarray]:
@@ -480,10 +508,11 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
             return _fit_shared_outputs(jobs, pairs, settings.trends, executor, kw, progress, desc)
     jobs = _inverse_jobs(tr, space)
     models, cv_table, chosen = final_fit(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
-    reference = None
+    reference, ref_models = None, None
     if settings.reference_load:
         reference = (float(np.mean(space.ranges["Fy"])), float(np.mean(space.ranges["Tx"])))
-    reduced = reduce_poses(tr["poses"], models, reference)
+        ref_models = reference_models(models, settings.reference_tolerance)
+    reduced = reduce_poses(tr["poses"], ref_models or models, reference)
     jobs = _forward_jobs(reduced, tr["loads"], space)
     fwd, fwd_table, fwd_chosen = final_fit(jobs, pairs, executor, kw, progress, "Kriging fits (final forward, CV)")
     models.update(fwd)
@@ -502,7 +531,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     ratios = None if settings.load_ratio_pad is None else load_ratio_box(tr["loads"], settings.load_ratio_pad)
     model = SurrogateContactModel({n: models[n] for n in ("Fy", "Tx")},
                                   {n: models[n] for n in OUTPUT_NAMES}, meta, training, reference_load=reference,
-                                  load_ratio_box=ratios)
+                                  load_ratio_box=ratios, reference=ref_models)
     refinement = {"stop": "not run: no baseline runs given to simulate", "rounds": []}
     if runs and settings.refine.rounds > 0:
         from kneesim.surrogate.executors import resolve_model

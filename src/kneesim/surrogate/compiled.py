@@ -92,11 +92,11 @@ def pack_surrogate(model) -> np.ndarray:
     """The flat, C-contiguous float64 array (layout in the module docstring) that
     :func:`surrogate_loads_packed` evaluates; a new array, independent of ``model`` (a
     :class:`kneesim.surrogate.model.SurrogateContactModel`: its ``forward``, ``inverse``,
-    ``forward_box``, ``inverse_box``, ``reference_load`` and ``load_ratio_box``)."""
+    ``reference``, ``forward_box``, ``inverse_box``, ``reference_load`` and ``load_ratio_box``)."""
     stages = [(P_FORWARD, FORWARD_OUTPUTS, [model.forward[n] for n in FORWARD_OUTPUTS]),
               (P_LOADS, LOAD_OUTPUTS, [model.inverse[n] for n in LOAD_OUTPUTS])]
     if model.reference_load is not None:
-        stages.append((P_REF, REFERENCE_OUTPUTS, [model.inverse[n] for n in REFERENCE_OUTPUTS]))
+        stages.append((P_REF, REFERENCE_OUTPUTS, [model.reference[n] for n in REFERENCE_OUTPUTS]))
     for _, names, models in stages:
         for name, m in zip(names, models):
             if m.lower_.shape != (_D,):

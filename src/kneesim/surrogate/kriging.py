@@ -54,6 +54,7 @@ except ImportError:  # pragma: no cover - optional: fitting still works, only sl
 __all__ = [
     "CORRELATIONS",
     "Kriging",
+    "compress_shared",
     "fit_shared",
     "n_trend_terms",
     "select_by_cv",
@@ -65,7 +66,7 @@ EXTRAPOLATIONS = ("linear", "kriging")
 _CODE = {"gaussian": 0, "exponential": 1, "matern52": 2}
 _SQRT5 = math.sqrt(5.0)
 _FORMAT = "kneesim.kriging"
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2  # 2: "support" (None, or how a compressed model was made: compress_shared)
 _MAX_NUGGET = 1e-6
 # Continuation modes per input past the box (Kriging._continuation_codes; packed records carry
 # them): the gradient as it is, slope 0 (the value at the face), at least as steep as a limit.
@@ -301,7 +302,9 @@ class Kriging:
 
     Attributes after ``fit``: ``theta_`` (d,), ``beta_`` (p,), ``alpha_`` (n,), ``sigma2_``
     (output units²), ``nugget_used_``, ``neg_log_likelihood_``, ``lower_``, ``upper_``, ``X_``,
-    ``y_``, ``exponents_`` (p, d), ``fit_s_``, ``n_evaluations_``.
+    ``y_``, ``exponents_`` (p, d), ``fit_s_``, ``n_evaluations_``, ``support_`` (None; for a
+    model made by :func:`compress_shared`, how: its ``X_`` are then the kept points only, and
+    the Kriging variance and leave-one-out formulas do not apply to it).
     """
 
     def __init__(
@@ -455,6 +458,7 @@ class Kriging:
                 f"(duplicate training points, or trend terms that the points cannot separate?)"
             )
         self.theta_ = theta
+        self.support_ = None
         self.nugget_used_ = nugget
         self.beta_ = fac.beta * y_std
         self.beta_[0] += y_mean  # row 0 of the exponents is the constant term
@@ -629,6 +633,9 @@ class Kriging:
         return float(np.sqrt(np.mean(z * z)))
 
     def _factorisation(self) -> _Factorisation:
+        if self.support_ is not None:
+            raise ValueError("Kriging: a compressed model (compress_shared) has no Kriging variance or "
+                             "leave-one-out residuals: its weights are a least-squares fit, not the interpolant")
         if getattr(self, "_fac", None) is None:
             # a model loaded by from_dict: refactorise at the stored parameters
             refit = Kriging(
@@ -665,6 +672,7 @@ class Kriging:
             "exponents": self.exponents_.copy(),
             "beta": self.beta_.copy(),
             "alpha": self.alpha_.copy(),
+            "support": None if self.support_ is None else dict(self.support_),
         }
 
     @classmethod
@@ -708,6 +716,11 @@ class Kriging:
         model.beta_ = np.asarray(data["beta"], dtype=np.float64)
         model.alpha_ = np.asarray(data["alpha"], dtype=np.float64)
         model.nugget_used_ = float(data["nugget_used"])
+        support = data.get("support")  # format 1 had none: every model was the full interpolant
+        if support is not None and not (isinstance(support, dict) and set(support) == set(_SUPPORT_KEYS)):
+            raise ValueError(f"Kriging.from_dict: 'support' must be null or have the keys {list(_SUPPORT_KEYS)}, "
+                             f"got {support!r}")
+        model.support_ = None if support is None else {k: support[k] for k in _SUPPORT_KEYS}
         model.sigma2_ = float(data.get("sigma2", math.nan))
         model.neg_log_likelihood_ = float(data.get("neg_log_likelihood", math.nan))
         model._fac = None
@@ -802,6 +815,86 @@ def fit_shared(X, Y, trend: int = 3, correlation: str = "gaussian", trends=None,
                      "theta": theta.tolist(), "nugget_used": float(model.nugget_used_),
                      "shared_trend": int(trend), "fit_s": time.perf_counter() - start})
     return models, rows
+
+
+_SUPPORT_KEYS = ("method", "n_data", "tolerance", "regularisation")
+
+
+def compress_shared(models, tolerance: float = 1e-4, regularisation: float = 1e-8) -> list:
+    """K fitted models sharing one kernel (:func:`fit_shared`) re-expressed on a subset of their
+    training points, so that a prediction costs r kernel evaluations instead of n.
+
+    The subset is chosen by pivoted Cholesky of the shared correlation matrix (LAPACK
+    ``dpstrf``): points are taken while the largest conditional variance of a remaining
+    point's kernel function given the chosen ones exceeds ``tolerance`` (relative to the
+    process variance; 1e-4: every training point's correlation function is reproduced by the
+    kept ones to ~1 % in sd). Each output's trend and weights are then refitted on *all* n
+    points by regularised least squares (the subset-of-regressors predictor, Rasmussen &
+    Williams 2006, section 8.3.1): minimise |y - F b - R_nr w|^2 + lambda w' R_rr w over the
+    trend coefficients b and weights w, lambda = ``regularisation`` in the standardised output
+    (it only steadies the solve). The predictor has the fitted model's form - trend plus
+    weighted kernel functions - so the packed evaluator runs it unchanged.
+
+    It is not the interpolant: the result misses the training values by up to the part of
+    the data the kept kernels cannot represent, and has no Kriging variance or leave-one-out
+    residuals (``support_`` records how it was made; those methods raise). Use it where a
+    smooth fit is what matters, e.g. a change of coordinates.
+    Returns K new models (the inputs are untouched): ``X_`` the r kept points (in training
+    order), ``alpha_`` (r,) the weights, ``beta_`` the refitted trend, ``y_`` the predictions
+    at the kept points."""
+    models = list(models)
+    if not models:
+        raise ValueError("compress_shared: needs at least one fitted model")
+    if not (0.0 < tolerance < 1.0):
+        raise ValueError(f"compress_shared: tolerance must be in (0, 1), got {tolerance!r}")
+    if not (0.0 < regularisation < 1.0):
+        raise ValueError(f"compress_shared: regularisation must be in (0, 1), got {regularisation!r}")
+    first = models[0]
+    for k, m in enumerate(models):
+        m._require_fitted()
+        if m.support_ is not None:
+            raise ValueError(f"compress_shared: model {k} is already compressed")
+        same = (m.correlation == first.correlation and np.array_equal(m.X_, first.X_)
+                and np.array_equal(m.theta_, first.theta_) and np.array_equal(m.lower_, first.lower_)
+                and np.array_equal(m.upper_, first.upper_))
+        if not same:
+            raise ValueError(f"compress_shared: model {k} does not share model 0's kernel (training inputs, "
+                             "box, correlation and length scales must be equal)")
+    n = first.X_.shape[0]
+    u = first._scaled(first.X_)
+    corr = _correlation(_CODE[first.correlation], u, u, first.theta_)
+    with first._blas_limit():
+        _, piv, rank, info = scipy.linalg.lapack.dpstrf(corr, tol=tolerance, lower=1)
+    if info < 0:
+        raise ValueError(f"compress_shared: LAPACK dpstrf failed (info {info})")
+    keep = np.sort(piv[: max(int(rank), 1)] - 1)  # 1-based pivots; kept in training order
+    r_nk = corr[:, keep]
+    chol = np.linalg.cholesky(corr[np.ix_(keep, keep)] + 1e-12 * np.eye(keep.size))
+    out = []
+    for m in models:
+        f = _trend_matrix(2.0 * u - 1.0, m.exponents_)
+        p = f.shape[1]
+        y_mean = float(m.y_.mean())
+        y_std = float(m.y_.std()) or 1.0
+        a = np.block([[f, r_nk], [np.zeros((keep.size, p)), math.sqrt(regularisation) * chol.T]])
+        b = np.r_[(m.y_ - y_mean) / y_std, np.zeros(keep.size)]
+        with m._blas_limit():
+            sol = np.linalg.lstsq(a, b, rcond=None)[0]
+        c = Kriging(trend=m.trend, correlation=m.correlation, n_starts=m.n_starts, seed=m.seed, nugget=m.nugget,
+                    theta_bounds=m.theta_bounds, theta=m.theta_, bounds=(m.lower_, m.upper_), maxiter=m.maxiter,
+                    extrapolation=m.extrapolation, continuation=m.continuation, blas_threads=m.blas_threads)
+        c.lower_, c.upper_, c.exponents_, c.theta_ = m.lower_.copy(), m.upper_.copy(), m.exponents_.copy(), m.theta_.copy()
+        c.nugget_used_, c.sigma2_, c.neg_log_likelihood_ = m.nugget_used_, m.sigma2_, math.nan
+        c.beta_ = sol[:p] * y_std
+        c.beta_[0] += y_mean
+        c.alpha_ = sol[p:] * y_std
+        c.X_ = m.X_[keep].copy()
+        c.support_ = {"method": "subset of regressors (pivoted Cholesky)", "n_data": int(n),
+                      "tolerance": float(tolerance), "regularisation": float(regularisation)}
+        c._fac, c._stack, c.fit_s_, c.n_evaluations_ = None, None, 0.0, 0
+        c.y_ = c.predict(c.X_)
+        out.append(c)
+    return out
 
 
 # Moved by job (compiled predictor, fast exp); still importable from here for older code. Lazy,

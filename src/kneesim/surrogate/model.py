@@ -80,12 +80,15 @@ from kneesim.surrogate.compiled import (
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
 
 FORMAT = "kneesim.surrogate"
-# 2: "reference_load"; 3: "load_ratio_box"; 4: "checksums" over every key, every setting stored
-# (older files are refused: what they lack would have to be defaulted)
-FORMAT_VERSION = 4
+# 2: "reference_load"; 3: "load_ratio_box"; 4: "checksums" over every key, every setting stored;
+# 5: the reference-stage models ("yt_ref", "xr_ref", role "reference") stored apart from the
+# inverse ones, and each model's "support" (older files are refused: what they lack would have
+# to be defaulted)
+FORMAT_VERSION = 5
 INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
 POSE_INPUTS = ("xt", "yt", "zt", "xr", "yr", "zr")
 LOAD_NAMES_6 = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")  # the columns of loads()
+REFERENCE_SUFFIX = "_ref"  # file names of the reference-stage models: yt_ref, xr_ref
 LOCAL_SD_NEIGHBOURS = 32  # loads_with_sd: 1.0-1.2x the full sd median on built-in and DM (docs/surrogate.md)
 MODEL_JSON, ARRAYS_NPZ = "model.json", "arrays.npz"
 _TRAIN_KEYS = ("indices", "inputs", "poses", "loads")
@@ -111,8 +114,12 @@ class SurrogateContactModel(ContactModel):
     meta: JSON-able build record (settings, design space, contact spec, CV table, chosen).
     training: {"indices" (n,), "inputs" (n, 6), "poses" (n, 6), "loads" (n, 6)} arrays.
     reference_load: ``(Fy_ref N, Tx_ref N·mm)``: the forward models take
-    :meth:`reduced_pose` (pose measured from the reference-load pose; needs inverse "yt" and
-    "xr"); None: they take the raw pose.
+    :meth:`reduced_pose` (pose measured from the reference-load pose); None: they take the raw
+    pose.
+    reference: {"yt", "xr"} -> fitted Kriging of the sample inputs that give the reference-load
+    pose (e.g. the inverse ones compressed by ``kriging.compress_shared``: a smooth change of
+    coordinates needs far fewer points than the inverse models); None: the inverse "yt" and
+    "xr" themselves. Only with ``reference_load``.
     load_ratio_box: ``(lower (6,), upper (6,))`` bounds of the loads per unit ``Fy``
     ``[Fx/Fy, 1, Fz/Fy, Tx/Fy mm, Ty/Fy mm, Tz/Fy mm]`` (:func:`load_ratio_box`); with it,
     ``loads`` returns zeros where ``Fy <= 0`` and clips the ratios (module docstring). None: the
@@ -123,17 +130,23 @@ class SurrogateContactModel(ContactModel):
     """
 
     def __init__(self, forward: dict, inverse: dict, meta: dict | None = None, training: dict | None = None,
-                 reference_load=None, load_ratio_box=None):
+                 reference_load=None, load_ratio_box=None, reference: dict | None = None):
         missing = [n for n in FORWARD_OUTPUTS if n not in forward] + [n for n in LOAD_OUTPUTS if n not in inverse]
         if reference_load is not None:
-            missing += [n for n in REFERENCE_OUTPUTS if n not in inverse]
+            missing += [n for n in REFERENCE_OUTPUTS if n not in (inverse if reference is None else reference)]
+        elif reference is not None:
+            raise ValueError("SurrogateContactModel: reference models given without a reference_load")
         if missing:
             raise ValueError(f"SurrogateContactModel: missing Kriging model(s) for {missing}")
         self.forward = {n: forward[n] for n in FORWARD_OUTPUTS}
         self.inverse = {n: inverse[n] for n in INVERSE_OUTPUTS if n in inverse}
+        self.reference = None
+        if reference_load is not None:
+            source = self.inverse if reference is None else reference
+            self.reference = {n: source[n] for n in REFERENCE_OUTPUTS}
         self.meta = dict(meta or {})
         self.training = {k: np.asarray(v) for k, v in (training or {}).items()}
-        for m in (*self.forward.values(), *self.inverse.values()):
+        for m in (*self.forward.values(), *self.inverse.values(), *(self.reference or {}).values()):
             m._require_fitted()
         self.reference_load = None
         if reference_load is not None:
@@ -189,7 +202,7 @@ class SurrogateContactModel(ContactModel):
 
     def reduced_poses(self, poses) -> np.ndarray:
         """:meth:`reduced_pose` of many poses (m, 6) at once (vectorised predict)."""
-        return reduce_poses(poses, self.inverse, self.reference_load)
+        return reduce_poses(poses, self.reference, self.reference_load)
 
     def loads(self, pose) -> np.ndarray:
         """Loads (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at ``pose`` (6,) [xt, yt, zt mm, xr, yr, zr deg]."""
@@ -303,7 +316,8 @@ class SurrogateContactModel(ContactModel):
 
     def __reduce__(self):
         return (_from_parts, (_parts(self.forward), _parts(self.inverse), self.meta, self.training,
-                              self.reference_load, self.load_ratio_box))
+                              self.reference_load, self.load_ratio_box,
+                              None if self.reference is None else _parts(self.reference)))
 
 
 def load_ratio_box(loads, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -325,17 +339,17 @@ def load_ratio_box(loads, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def reduce_poses(poses, inverse: dict, reference_load) -> np.ndarray:
+def reduce_poses(poses, reference: dict, reference_load) -> np.ndarray:
     """Poses (m, 6) [mm, deg] with ``yt`` and ``xr`` measured from the reference-load pose:
-    ``inverse["yt"]`` and ``inverse["xr"]`` (fitted Kriging of the sample inputs) evaluated at
-    ``(Fy_ref, Tx_ref, xt, zt, yr, zr)``. ``reference_load`` None: the poses unchanged (a copy)."""
+    ``reference["yt"]`` and ``reference["xr"]`` (fitted Kriging of the sample inputs) evaluated
+    at ``(Fy_ref, Tx_ref, xt, zt, yr, zr)``. ``reference_load`` None: the poses unchanged (a copy)."""
     P = np.array(np.atleast_2d(poses), dtype=np.float64)
     if reference_load is None:
         return P
     Z = np.column_stack([np.full(len(P), reference_load[0]), np.full(len(P), reference_load[1]),
                          P[:, 0], P[:, 2], P[:, 4], P[:, 5]])
-    P[:, 1] -= inverse["yt"].predict(Z)
-    P[:, 3] -= inverse["xr"].predict(Z)
+    P[:, 1] -= reference["yt"].predict(Z)
+    P[:, 3] -= reference["xr"].predict(Z)
     return P
 
 
@@ -344,11 +358,12 @@ def _parts(models: dict) -> dict:
 
 
 def _from_parts(forward: dict, inverse: dict, meta: dict, training: dict, reference_load=None,
-                load_ratio_box=None) -> SurrogateContactModel:
+                load_ratio_box=None, reference=None) -> SurrogateContactModel:
     K = _kriging_module().Kriging
     return SurrogateContactModel({n: K.from_dict(d) for n, d in forward.items()},
                                  {n: K.from_dict(d) for n, d in inverse.items()}, meta, training, reference_load,
-                                 load_ratio_box)
+                                 load_ratio_box,
+                                 None if reference is None else {n: K.from_dict(d) for n, d in reference.items()})
 
 
 # ------------------------------------------------------------------------ file format
@@ -398,7 +413,9 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     arrays, models = {}, {}
-    for role, group, inputs in (("forward", model.forward, POSE_INPUTS), ("inverse", model.inverse, SAMPLE_NAMES)):
+    reference = {n + REFERENCE_SUFFIX: m for n, m in (model.reference or {}).items()}
+    for role, group, inputs in (("forward", model.forward, POSE_INPUTS), ("inverse", model.inverse, SAMPLE_NAMES),
+                                ("reference", reference, SAMPLE_NAMES)):
         for name, m in group.items():
             d = m.to_dict()
             scal = {k: v for k, v in d.items() if not isinstance(v, np.ndarray)}
@@ -442,6 +459,7 @@ KRIGING_SCALARS = {
     "format": str, "format_version": int, "trend": int, "correlation": str, "n_starts": int, "seed": int,
     "nugget": float, "nugget_used": float, "theta_bounds": list, "maxiter": int, "extrapolation": str,
     "continuation": (list, type(None)), "neg_log_likelihood": float, "sigma2": float,
+    "support": (dict, type(None)),
 }
 KRIGING_ARRAYS = ("X", "alpha", "beta", "exponents", "lower", "theta", "upper", "y")
 
@@ -490,8 +508,13 @@ def _check_document(doc: dict, jpath: Path) -> None:
         if not ok(doc[key]):
             raise bad(key, what, doc[key])
     models = doc["models"]
-    role_of = {n: "forward" for n in FORWARD_OUTPUTS} | {n: "inverse" for n in INVERSE_OUTPUTS}
-    required = FORWARD_OUTPUTS + LOAD_OUTPUTS + (REFERENCE_OUTPUTS if doc["reference_load"] is not None else ())
+    role_of = ({n: "forward" for n in FORWARD_OUTPUTS} | {n: "inverse" for n in INVERSE_OUTPUTS}
+               | {n + REFERENCE_SUFFIX: "reference" for n in REFERENCE_OUTPUTS})
+    referenced = tuple(n + REFERENCE_SUFFIX for n in REFERENCE_OUTPUTS) if doc["reference_load"] is not None else ()
+    required = FORWARD_OUTPUTS + LOAD_OUTPUTS + referenced
+    stray = [n for n in models if role_of.get(n) == "reference" and not referenced]
+    if stray:
+        raise SurrogateFileError(f"{jpath}: unexpected key 'models.{stray[0]}' (a reference model without a reference_load)")
     for name in required:
         if name not in models:
             raise SurrogateFileError(f"{jpath}: missing key 'models.{name}' (the {role_of[name]} Kriging model of {name})")
@@ -561,9 +584,9 @@ def load_surrogate(path) -> SurrogateContactModel:
     if version > FORMAT_VERSION:
         raise SurrogateFileError(f"{jpath}: format_version {version} is newer than this kneesim reads ({FORMAT_VERSION}); upgrade kneesim")
     if version < FORMAT_VERSION:
-        raise SurrogateFileError(f"{jpath}: format_version {version} is older than {FORMAT_VERSION}, the first whose "
-                                 "content is checksummed and whose settings are all stored; rebuild the model "
-                                 "(kneesim build-surrogate)")
+        raise SurrogateFileError(f"{jpath}: format_version {version} is older than {FORMAT_VERSION}, the only one "
+                                 "this kneesim reads (older files lack content it would have to default: see "
+                                 "docs/surrogate.md, 'Files'); rebuild the model (kneesim build-surrogate)")
     _check_document(doc, jpath)
     _check_checksums(doc, jpath)
     if not apath.is_file():
@@ -576,7 +599,7 @@ def load_surrogate(path) -> SurrogateContactModel:
     except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
         raise SurrogateFileError(f"{apath}: cannot be read ({exc})") from exc
     K = _kriging_module().Kriging
-    forward, inverse = {}, {}
+    forward, inverse, reference = {}, {}, {}
     for name, entry in doc["models"].items():
         d = dict(entry["scalars"])
         for k in entry["arrays"]:
@@ -590,7 +613,10 @@ def load_surrogate(path) -> SurrogateContactModel:
             m = K.from_dict(d)
         except (ValueError, TypeError) as exc:
             raise SurrogateFileError(f"{apath}: model {name!r}: {exc}") from exc
-        (forward if entry["role"] == "forward" else inverse)[name] = m
+        if entry["role"] == "reference":
+            reference[name[: -len(REFERENCE_SUFFIX)]] = m
+        else:
+            (forward if entry["role"] == "forward" else inverse)[name] = m
     training = {}
     for k in doc["training"]:
         if f"train.{k}" not in arrays:
@@ -599,6 +625,7 @@ def load_surrogate(path) -> SurrogateContactModel:
     meta = {k: v for k, v in doc.items() if k not in _RESERVED or k == "baseline_equilibrium_machine_q"}
     meta.update(format=doc["format"], format_version=version, kneesim_version=doc["kneesim_version"])
     try:
-        return SurrogateContactModel(forward, inverse, meta, training, doc["reference_load"], doc["load_ratio_box"])
+        return SurrogateContactModel(forward, inverse, meta, training, doc["reference_load"], doc["load_ratio_box"],
+                                     reference or None)
     except ValueError as exc:
         raise SurrogateFileError(f"{jpath}: {exc}") from exc

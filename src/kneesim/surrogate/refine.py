@@ -347,24 +347,29 @@ def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor
 
 def _refit(model, training: dict, space, settings: RefineSettings, kw: dict, extra_meta: dict, executor=None):
     """The surrogate refitted on ``training`` with each model's (trend, correlation) kept."""
-    from kneesim.surrogate.build import _forward_jobs, _inverse_jobs
+    from kneesim.surrogate.build import _forward_jobs, _inverse_jobs, reference_models
     from kneesim.surrogate.model import SurrogateContactModel, load_ratio_box, reduce_poses
 
     inv_jobs = {n: j for n, j in _inverse_jobs(training, space).items() if n in model.inverse}
     chosen = model.meta.get("chosen") or {}
     inverse = _fit_all(inv_jobs, model.inverse, settings, kw, executor, chosen)
-    reduced = reduce_poses(training["poses"], inverse, model.reference_load)
+    reference = None
+    if model.reference_load is not None:
+        reference = reference_models(inverse, model.meta["build_settings"]["reference_tolerance"])
+    reduced = reduce_poses(training["poses"], reference or inverse, model.reference_load)
     forward = _fit_all(_forward_jobs(reduced, training["loads"], space), model.forward, settings, kw, executor, chosen)
     ratios = None if model.load_ratio_box is None else load_ratio_box(
         training["loads"], model.meta["build_settings"].get("load_ratio_pad") or 0.0)
     meta = {**model.meta, **extra_meta}
     return SurrogateContactModel(forward, inverse, meta, {k: training[k] for k in ("indices", "inputs", "poses", "loads")},
-                                 reference_load=model.reference_load, load_ratio_box=ratios)
+                                 reference_load=model.reference_load, load_ratio_box=ratios, reference=reference)
 
 
 def _fingerprint(model, runs_key: str, settings: RefineSettings) -> str:
+    # the build's settings too: they decide the models, hence the states the rounds visit
     blob = json.dumps({"training": hashlib.sha256(np.ascontiguousarray(model.training["poses"]).tobytes()).hexdigest(),
-                       "runs": runs_key, "settings": settings.to_dict()}, sort_keys=True)
+                       "runs": runs_key, "settings": settings.to_dict(),
+                       "build": model.meta.get("build_settings")}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
