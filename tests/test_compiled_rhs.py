@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from numba import njit
 
 from kneesim.contact.base import ContactModel
 from kneesim.dynamics import compiled, equations, radau
@@ -273,3 +274,38 @@ def test_capabilities_are_declared_not_sniffed():
     assert as_contact_model(CompiledSpring(K)).compiled_contact() is not None
     with pytest.raises(TypeError, match="loads"):
         as_contact_model(object())
+
+
+@njit
+def _rimmed_spring_loads(pose, cdata, out):
+    """The linear spring, with no contact at all past |xt| = 1 mm (a rim the femur slides off)."""
+    inside = compiled.linear_spring_loads_packed(pose, cdata, out)
+    if abs(pose[0]) > 1.0:
+        out[:] = 0.0
+    return inside
+
+
+@dataclass(frozen=True)
+class PyRimmedSpring(PySpring):
+    def loads(self, pose):
+        return np.zeros(6) if abs(pose[0]) > 1.0 else super().loads(pose)
+
+
+@dataclass(frozen=True)
+class CompiledRimmedSpring(PyRimmedSpring):
+    def compiled_contact(self):
+        return _rimmed_spring_loads, compiled.pack_linear_spring(self.K)
+
+
+def test_losing_contact_is_recorded_alike_on_both_paths():
+    """A femur that slides off the contact: the compiled run (rows handed over a chunk at a time)
+    and the Python-callback run (row by row) record the same rows and stop alike."""
+    fast = simulate(CompiledRimmedSpring(K), progress=False)
+    slow = simulate(PyRimmedSpring(K), progress=False)
+    assert fast.status == slow.status == "diverged"
+    assert fast.message == slow.message
+    assert 1 < fast.time_s.size < 201
+    np.testing.assert_array_equal(fast.time_s, slow.time_s)
+    np.testing.assert_allclose(fast.loads, slow.loads, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(fast.pose, slow.pose, rtol=1e-12, atol=1e-12)
+    assert "the femur left the insert: no contact for" in fast.message

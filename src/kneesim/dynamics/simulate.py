@@ -158,11 +158,12 @@ class _Radau5Run:
     def contact_evaluations(self) -> int:
         return self.counts()["contact_evaluations"]
 
-    def run(self, t_out, record, bar, n_chunks):
+    def run(self, t_out, record, bar, n_chunks, record_block=None):
         """Integrate to the end in ``n_chunks`` chunks, calling ``record(t, y)`` for every
-        output sample after t = 0 as it is computed (for a compiled contact model with the row's
-        pose, loads and applied inputs computed in compiled code per chunk:
-        ``record(t, y, (pose, loads, applied))``); raises _Diverged on failure."""
+        output sample after t = 0 as it is computed; for a compiled contact model the rows'
+        poses, loads and applied inputs are computed in compiled code per chunk and handed over
+        a chunk at a time: ``record_block(ts (k,), ys (k, 10), (poses (k, 6), loads (k, 6),
+        applied (k, 3)))``. Raises _Diverged on failure."""
         t_end, rtol, atol, max_step = self.args
         y_out = np.zeros((t_out.size, 10))
         if self._recorder is not None:
@@ -183,8 +184,7 @@ class _Radau5Run:
             n_out = int(st.iwork[radau.I_NOUT])
             if self._recorder is not None:
                 self._recorder(t_out, y_out, k_rec, n_out, self.data, *rows)
-                for i in range(k_rec, n_out):
-                    record(t_out[i], y_out[i], (rows[0][i], rows[1][i], rows[2][i]))
+                record_block(t_out[k_rec:n_out], y_out[k_rec:n_out], tuple(r[k_rec:n_out] for r in rows))
             else:
                 for i in range(k_rec, n_out):
                     record(t_out[i], y_out[i])
@@ -360,6 +360,22 @@ def simulate(
         applied_out.append((f_ax, f_ap, t_ie))
         parts_out.append(parts)
 
+    def record_block(ts, ys, computed):
+        """``record`` of the rows of a compiled run's chunk (``_Radau5Run.run``): one numpy
+        test for contact over the chunk instead of per-row Python (~8 us a row, 7 % of a
+        surrogate cycle); row by row only where the contact is or was lost."""
+        P, L, A = computed
+        if no_contact_since is not None or np.any(~L.any(axis=1) & (A[:, 0] > 0)):
+            for i in range(ts.size):
+                record(ts[i], ys[i], (P[i], L[i], A[i]))
+            return
+        counter.counts["output"] += ts.size
+        times.extend(ts.tolist())
+        poses.extend(P)
+        loads_out.extend(L)
+        applied_out.extend(A)
+        parts_out.extend([no_parts] * ts.size)
+
     def evaluate_row(t, y):
         fl = system.flexion(t)
         pose = system.pose(y[:5], fl[0])
@@ -389,7 +405,7 @@ def simulate(
             record(0.0, y0)
             k_next = 1
             if solver == "radau5":
-                run.run(t_out, record, bar, cycles * _CHUNKS_PER_CYCLE)
+                run.run(t_out, record, bar, cycles * _CHUNKS_PER_CYCLE, record_block)
                 k_next = t_out.size
             while k_next < t_out.size:
                 t_prev = ode.t
