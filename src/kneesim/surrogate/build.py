@@ -502,10 +502,11 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     tr = _training(results, accepted)
     pairs = [(t, c) for c in settings.correlations for t in settings.trends]
     # Inverse models first: their yt, xr give the reference-load pose the forward models use.
-    final_fit = _fit_outputs
     if settings.kernel_sharing == "stage":
         def final_fit(jobs, pairs, executor, kw, progress, desc):
             return _fit_shared_outputs(jobs, pairs, settings.trends, executor, kw, progress, desc)
+    else:
+        final_fit = _fit_outputs
     jobs = _inverse_jobs(tr, space)
     models, cv_table, chosen = final_fit(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
     reference, ref_models = None, None
