@@ -250,3 +250,24 @@ def test_pickles_for_worker_processes(built):
     out, model = built
     q = _centre(model)
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(model)).loads(q), model.loads(q))
+
+
+def test_reference_stage_compressed_per_output_without_shared_kernels_or_not_at_all(tmp_path):
+    """kernel_sharing "none": yt and xr have their own kernels and are compressed one by one;
+    reference_tolerance None keeps the inverse models themselves as the reference stage."""
+    from dataclasses import replace
+
+    baseline = synthetic_baseline(MODEL, n=41)
+    per_output, _ = build_surrogate(baseline, MODEL, tmp_path / "none", replace(TINY, kernel_sharing="none"),
+                                    executor=SerialExecutor(), progress=False)
+    for n in ("yt", "xr"):
+        assert per_output.reference[n].support_ is not None
+        assert per_output.reference[n].X_.shape[0] < per_output.inverse[n].X_.shape[0]
+    full, _ = build_surrogate(baseline, MODEL, tmp_path / "full", replace(TINY, reference_tolerance=None),
+                              executor=SerialExecutor(), progress=False)
+    assert all(full.reference[n] is full.inverse[n] for n in ("yt", "xr"))
+    back = load_surrogate(tmp_path / "full")
+    q = _centre(full)
+    np.testing.assert_array_equal(back.loads(q), full.loads(q))
+    with pytest.raises(ValueError, match="reference_tolerance"):
+        replace(TINY, reference_tolerance=0.0)
