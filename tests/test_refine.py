@@ -151,3 +151,24 @@ def test_calibration_recovers_a_known_noise_floor_and_scale():
         assert cal["scale"][name] == pytest.approx(scale[j], rel=0.08), name
         assert cal["noise"][name] == pytest.approx(noise[j], rel=0.15, abs=0.02 * scale[j]), name
     assert cal["scale"]["Tz"] == 1.0 and cal["noise"]["Tz"] == 0.0
+
+
+def test_the_stop_test_bounds_the_maximum_error_too():
+    """An EF check whose RMSE is well inside half its bound but whose largest error reaches the
+    bound does not stop the refinement (unless max_tolerance is None); a run that did not finish
+    never does."""
+    from kneesim.surrogate.refine import _met
+
+    class Done:
+        status = "ok"
+
+    stats = {n: {"rmse": 0.3 * b, "max_abs": 0.3 * m} for n, b, m in
+             (("Fx", 3, 15), ("Fy", 3, 15), ("Fz", 3, 15), ("Tx", 110, 250), ("Ty", 110, 250), ("Tz", 110, 250))}
+    settings = RefineSettings()
+    assert _met(stats, [Done()], settings) == pytest.approx(0.6)  # 0.3 / 0.5, both measures
+    stats["Fy"]["max_abs"] = 15.0  # at the seed's max-error bound: 2x the stop test
+    assert _met(stats, [Done()], settings) == pytest.approx(2.0)
+    assert _met(stats, [Done()], RefineSettings(max_tolerance=None)) == pytest.approx(0.6)
+    assert _met(stats, [None], settings) == float("inf")
+    with pytest.raises(ValueError, match="max_tolerance"):
+        RefineSettings(max_tolerance=0.0)

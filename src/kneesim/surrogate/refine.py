@@ -52,7 +52,7 @@ from kneesim.contact.base import LayerPenetrationError
 from kneesim.geometry.pose import POSE_NAMES
 from kneesim.surrogate.model import LOCAL_SD_NEIGHBOURS
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
-from kneesim.surrogate.targets import LOAD_NAMES, SEED_RMSE_BOUND
+from kneesim.surrogate.targets import LOAD_NAMES, SEED_MAX_BOUND, SEED_RMSE_BOUND
 
 __all__ = ["RefineSettings", "ef_check", "refine_surrogate"]
 
@@ -75,7 +75,10 @@ class RefineSettings:
     needs first (0: no tube). samples_per_run:
     states of each surrogate run evaluated with EF per round (evenly spread over its rows).
     tolerance: stop when every load's EF-check RMSE is below this fraction of the seed's RMSE
-    bound (3 N, 110 N·mm). min_axial_n: states whose EF axial load is below this (N) are not
+    bound (3 N, 110 N·mm), and, with ``max_tolerance``, its largest error below that fraction
+    of the seed's maximum-error bound (15 N, 250 N·mm) too: the study bounds both, and an
+    RMSE at a third of its bound hid a maximum at its bound (ultracongruent, 22/24 met);
+    None: the RMSE alone. min_axial_n: states whose EF axial load is below this (N) are not
     added (lift-off, swing with almost no load: nothing to learn, and Fy <= 0 is no valid
     inverse-model input). state_margin: states with an input (Fy, Tx, xt, zt, yr, zr) or output
     (Fx, Fz, Ty, Tz, yt, xr) more than this fraction of its baseline range outside that range
@@ -97,6 +100,7 @@ class RefineSettings:
     tube_width: float = 0.1
     samples_per_run: int = 100
     tolerance: float = 0.5
+    max_tolerance: float | None = 0.5
     min_axial_n: float = 5.0
     state_margin: float = 0.5
     refit: str = "optimise"
@@ -119,6 +123,8 @@ class RefineSettings:
             raise ValueError(f"RefineSettings: samples_per_run must be an integer >= 2, got {self.samples_per_run!r}")
         if not (np.isfinite(self.tolerance) and self.tolerance > 0):
             raise ValueError(f"RefineSettings: tolerance must be > 0, got {self.tolerance!r}")
+        if self.max_tolerance is not None and not (np.isfinite(self.max_tolerance) and self.max_tolerance > 0):
+            raise ValueError(f"RefineSettings: max_tolerance must be > 0 or None, got {self.max_tolerance!r}")
         if int(self.fallback_points) != self.fallback_points or self.fallback_points < 0:
             raise ValueError(f"RefineSettings: fallback_points must be an integer >= 0, got {self.fallback_points!r}")
         if not (self.fallback_above >= 0):
@@ -499,10 +505,13 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         entry = {"round": k, "runs": notes, "n_states": int(len(poses)), "check": stats}
         rounds.append(entry)
         score = _score(stats, results)
-        if best is None or score < best[0]:
-            best = (score, k, model, check)
-        if score < settings.tolerance:
-            stop_reason = f"every load's EF-check RMSE below {settings.tolerance} x the seed bound"
+        met = _met(stats, results, settings)
+        if best is None or met < best[0]:
+            best = (met, k, model, check)
+        if met < 1.0:
+            stop_reason = f"every load's EF-check RMSE below {settings.tolerance} x the seed bound" + (
+                "" if settings.max_tolerance is None else
+                f" and its maximum error below {settings.max_tolerance} x the seed's")
             break
         if k == settings.rounds:
             break
@@ -530,6 +539,17 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
               "n_training_after": int(len(model.training["poses"])), "refine_s": time.perf_counter() - t0,
               "sd_calibration": model.sd_calibration}
     return model, report
+
+
+def _met(stats: dict, results: list, settings: RefineSettings) -> float:
+    """How far a check is from the stop test (< 1: met): the worst of each load's RMSE /
+    (tolerance x seed RMSE bound) and, with ``max_tolerance``, max error / (max_tolerance x seed
+    max-error bound); inf for a run that did not finish. The round kept is the one lowest in it."""
+    worst = _score(stats, results) / settings.tolerance
+    if settings.max_tolerance is not None and math.isfinite(worst):
+        vals = [stats[n]["max_abs"] / SEED_MAX_BOUND[n] for n in LOAD_NAMES if stats[n]["max_abs"] is not None]
+        worst = max(worst, max(vals) / settings.max_tolerance) if vals else math.inf
+    return worst
 
 
 def _score(stats: dict, results: list) -> float:
