@@ -154,9 +154,9 @@ def test_calibration_recovers_a_known_noise_floor_and_scale():
 
 
 def test_the_stop_test_bounds_the_maximum_error_too():
-    """An EF check whose RMSE is well inside half its bound but whose largest error reaches the
-    bound does not stop the refinement (unless max_tolerance is None); a run that did not finish
-    never does."""
+    """With max_tolerance, an EF check whose RMSE is well inside half its bound but whose largest
+    error reaches the bound does not stop the refinement (by default, the RMSE alone decides); a
+    run that did not finish never does."""
     from kneesim.surrogate.refine import _met
 
     class Done:
@@ -164,11 +164,11 @@ def test_the_stop_test_bounds_the_maximum_error_too():
 
     stats = {n: {"rmse": 0.3 * b, "max_abs": 0.3 * m} for n, b, m in
              (("Fx", 3, 15), ("Fy", 3, 15), ("Fz", 3, 15), ("Tx", 110, 250), ("Ty", 110, 250), ("Tz", 110, 250))}
-    settings = RefineSettings()
+    settings = RefineSettings(max_tolerance=0.5)
     assert _met(stats, [Done()], settings) == pytest.approx(0.6)  # 0.3 / 0.5, both measures
     stats["Fy"]["max_abs"] = 15.0  # at the seed's max-error bound: 2x the stop test
     assert _met(stats, [Done()], settings) == pytest.approx(2.0)
-    assert _met(stats, [Done()], RefineSettings(max_tolerance=None)) == pytest.approx(0.6)
+    assert _met(stats, [Done()], RefineSettings()) == pytest.approx(0.6)  # default: the RMSE alone
     assert _met(stats, [None], settings) == float("inf")
     with pytest.raises(ValueError, match="max_tolerance"):
         RefineSettings(max_tolerance=0.0)

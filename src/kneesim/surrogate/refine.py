@@ -75,10 +75,12 @@ class RefineSettings:
     needs first (0: no tube). samples_per_run:
     states of each surrogate run evaluated with EF per round (evenly spread over its rows).
     tolerance: stop when every load's EF-check RMSE is below this fraction of the seed's RMSE
-    bound (3 N, 110 N·mm), and, with ``max_tolerance``, its largest error below that fraction
-    of the seed's maximum-error bound (15 N, 250 N·mm) too: the study bounds both, and an
-    RMSE at a third of its bound hid a maximum at its bound (ultracongruent, 22/24 met);
-    None: the RMSE alone. min_axial_n: states whose EF axial load is below this (N) are not
+    bound (3 N, 110 N·mm). max_tolerance: also require its largest error below this fraction
+    of the seed's maximum-error bound (15 N, 250 N·mm); None (default): the RMSE alone. At 0.5
+    it did not help where it was meant to (ultracongruent refined one round more, to a check
+    of 0.09 / 0.17 of the bounds, and its simulation still met 22/24: the misses are a fast EF
+    transient at 88-90 % of the cycle), and DM, whose EF check carries EF's own noise, ran all
+    rounds (build past 15 min). min_axial_n: states whose EF axial load is below this (N) are not
     added (lift-off, swing with almost no load: nothing to learn, and Fy <= 0 is no valid
     inverse-model input). state_margin: states with an input (Fy, Tx, xt, zt, yr, zr) or output
     (Fx, Fz, Ty, Tz, yt, xr) more than this fraction of its baseline range outside that range
@@ -100,7 +102,7 @@ class RefineSettings:
     tube_width: float = 0.1
     samples_per_run: int = 100
     tolerance: float = 0.5
-    max_tolerance: float | None = 0.5
+    max_tolerance: float | None = None
     min_axial_n: float = 5.0
     state_margin: float = 0.5
     refit: str = "optimise"
