@@ -849,17 +849,16 @@ def compress_shared(models, tolerance: float = 1e-4, regularisation: float = 1e-
         raise ValueError(f"compress_shared: tolerance must be in (0, 1), got {tolerance!r}")
     if not (0.0 < regularisation < 1.0):
         raise ValueError(f"compress_shared: regularisation must be in (0, 1), got {regularisation!r}")
+    from kneesim.surrogate.kriging_packed import shares_kernel  # it imports this module
+
     first = models[0]
     for k, m in enumerate(models):
         m._require_fitted()
         if m.support_ is not None:
             raise ValueError(f"compress_shared: model {k} is already compressed")
-        same = (m.correlation == first.correlation and np.array_equal(m.X_, first.X_)
-                and np.array_equal(m.theta_, first.theta_) and np.array_equal(m.lower_, first.lower_)
-                and np.array_equal(m.upper_, first.upper_))
-        if not same:
+        if not shares_kernel(first, m):
             raise ValueError(f"compress_shared: model {k} does not share model 0's kernel (training inputs, "
-                             "box, correlation and length scales must be equal)")
+                             "box, correlation, length scales and extrapolation must be equal)")
     n = first.X_.shape[0]
     u = first._scaled(first.X_)
     corr = _correlation(_CODE[first.correlation], u, u, first.theta_)
