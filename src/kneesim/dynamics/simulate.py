@@ -362,8 +362,8 @@ def simulate(
 
     def record_block(ts, ys, computed):
         """``record`` of the rows of a compiled run's chunk (``_Radau5Run.run``): one numpy
-        test for contact over the chunk instead of per-row Python (~8 us a row, 7 % of a
-        surrogate cycle); row by row only where the contact is or was lost."""
+        test for contact over the chunk, because per-row Python was a visible share of a
+        surrogate cycle (docs/performance.md); row by row only where the contact is or was lost."""
         P, L, A = computed
         if no_contact_since is not None or np.any(~L.any(axis=1) & (A[:, 0] > 0)):
             for i in range(ts.size):

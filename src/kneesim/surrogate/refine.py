@@ -76,11 +76,9 @@ class RefineSettings:
     states of each surrogate run evaluated with EF per round (evenly spread over its rows).
     tolerance: stop when every load's EF-check RMSE is below this fraction of the seed's RMSE
     bound (3 N, 110 N·mm). max_tolerance: also require its largest error below this fraction
-    of the seed's maximum-error bound (15 N, 250 N·mm); None (default): the RMSE alone. At 0.5
-    it did not help where it was meant to (ultracongruent refined one round more, to a check
-    of 0.09 / 0.17 of the bounds, and its simulation still met 22/24: the misses are a fast EF
-    transient at 88-90 % of the cycle), and DM, whose EF check carries EF's own noise, ran all
-    rounds (build past 15 min). min_axial_n: states whose EF axial load is below this (N) are not
+    of the seed's maximum-error bound (15 N, 250 N·mm); None (default): the RMSE alone (why:
+    docs/surrogate.md, the refinement's "stop" row - a check's largest error carries EF's own
+    noise, and chasing it cost builds without changing the figures met). min_axial_n: states whose EF axial load is below this (N) are not
     added (lift-off, swing with almost no load: nothing to learn, and Fy <= 0 is no valid
     inverse-model input). state_margin: states with an input (Fy, Tx, xt, zt, yr, zr) or output
     (Fx, Fz, Ty, Tz, yt, xr) more than this fraction of its baseline range outside that range
