@@ -7,7 +7,9 @@ Usage:
 For each implant: ``reproduce`` into OUT/<implant> (finished stages are reused: delete a folder
 for a fresh timing), then one table row: the 24 seed figures as error / bound (< 1 meets it),
 how many are met, the build's wall time, EF and surrogate cycle CPU and the speed-up (timed in
-the same run, same solver), and the EF check at the surrogate's own states. Writes
+the same run, same solver), the EF check at the surrogate's own states, and how much of a seed
+bound a constant load error of a tenth of an RMSE bound alone uses (the study's EF sensitivity
+stage). Writes
 OUT/implants.json and prints a Markdown table; with ``--fallback FACTOR`` also the run with the EF
 fallback (figures met, queries sent to EF, speed-up). DM needs ../shared/data/grand_challenge_dm/.
 Timings on a shared 2-core machine move with the other jobs on it.
@@ -27,7 +29,7 @@ def _settings(name: str, method: str, fallback=None):
     from kneesim.geometry.parametric import VARIANTS
     from kneesim.study.reproduce import StudySettings
 
-    build = {"refine": {"rounds": 0}, "max_fit_points": None} if method == "seed" else {}
+    build = {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None} if method == "seed" else {}
     if name == "builtin":
         implant = ImplantSpec()
     elif name == "dm":
@@ -50,6 +52,10 @@ def _row(name: str, report: dict) -> dict:
             "n_training": report.get("n_training"),
             "ef_check_rmse": {n: s["rmse"] for n, s in (check.get("per_load") or {}).items()},
             "ef_check_within_2sd": check.get("within_2sd_all"),
+            "ef_sensitivity": None if not report.get("ef_sensitivity") else {
+                "worst": report["ef_sensitivity"]["worst"],
+                "per_load": {n: {k: r[k] for k in ("worst_figure", "worst_ratio")}
+                             for n, r in report["ef_sensitivity"]["per_load"].items()}},
             "fallback": None if not report.get("fallback") else {
                 k: report["fallback"][k] for k in ("figures_met", "fallback_fraction", "speedup", "status")}}
 
@@ -76,8 +82,9 @@ def main() -> None:
     (args.out / "implants.json").write_text(json.dumps(rows, indent=1))
     cols = sorted({c for r in rows for c in r["ratios"]}, key=lambda c: (c.split(":")[0] != "rmse", c))
     print("\n| implant | met | build s | EF s | surrogate s | speed-up | points | with fallback: met, to EF, speed-up | "
+          "EF sensitivity: worst share of a bound from 0.1 x an RMSE bound | "
           + " | ".join(cols) + " |")
-    print("| --- " * (8 + len(cols)) + "|")
+    print("| --- " * (9 + len(cols)) + "|")
     for r in rows:
         sp = "-" if r["speedup"] is None else f"{r['speedup']:.0f}x"
         fb = r["fallback"]
@@ -86,8 +93,10 @@ def main() -> None:
         else:
             fb_sp = "-" if fb["speedup"] is None else f"{fb['speedup']:.1f}x"
             fb_text = f"{fb['figures_met']}/24, {100 * (fb['fallback_fraction'] or 0):.1f} %, {fb_sp}"
+        sens = r["ef_sensitivity"]
+        sens_text = "-" if sens is None else f"{sens['worst']['ratio']:.2f} ({sens['worst']['figure']}, {sens['worst']['load']} offset)"
         print(f"| {r['implant']} | {r['met']}/{r['of']} | {r['build_s']:.0f} | {r['ef_cycle_s']:.2f} | "
-              f"{r['surrogate_cycle_s'] * 1e3:.1f} ms | {sp} | {r['n_training']} | {fb_text} | "
+              f"{r['surrogate_cycle_s'] * 1e3:.1f} ms | {sp} | {r['n_training']} | {fb_text} | {sens_text} | "
               + " | ".join(f"{r['ratios'][c]:.2f}" for c in cols) + " |")
 
 

@@ -279,6 +279,52 @@ def test_likelihood_gradient_matches_finite_differences(correlation):
     np.testing.assert_allclose(analytic, numeric, rtol=1e-4, atol=1e-4 * np.abs(numeric).max())
 
 
+@pytest.mark.parametrize("correlation", ["gaussian", "matern52"])
+def test_likelihood_gradient_in_the_noise_matches_finite_differences(correlation):
+    x = sample(40, 14)
+    y = smooth(x)
+    code = K._CODE[correlation]
+    u = (x - LOWER) / (UPPER - LOWER)
+    dist_pow = (u.T[:, :, None] - u.T[:, None, :]) ** 2
+    f = K._trend_matrix(2 * u - 1, trend_exponents(3, 1))
+    objective = K._Objective(code, dist_pow, f, (y - y.mean()) / y.std(), 1e-10, noise=True)
+    log_params = np.log([0.3, 0.7, 0.2, 1e-3])  # three length scales, then the nugget
+    analytic = objective(log_params)[1]
+    numeric = approx_fprime(log_params, objective.value, 1e-6)
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-4, atol=1e-4 * np.abs(numeric).max())
+    assert abs(numeric[3]) > 1e-2  # the nugget's own derivative is compared, not a zero
+
+
+@pytest.mark.parametrize("noise_sd", [0.01, 0.04])
+def test_estimated_noise_recovers_the_data_noise_and_beats_interpolation(noise_sd):
+    """Data with white noise of known sd: the maximum-likelihood nugget's noise sd
+    sqrt(nugget x sigma2) is the true one within 25 %, and the regressing model predicts the
+    noise-free function better than the interpolant of the noisy data."""
+    x, x_test = sample(200, 21), sample(400, 22)
+    truth = smooth(x)
+    y = truth + noise_sd * np.ptp(truth) * np.random.default_rng(23).normal(size=truth.size)
+    noisy = Kriging(trend=1, noise_bounds=(1e-10, 1e-1)).fit(x, y)
+    plain = Kriging(trend=1).fit(x, y)
+    estimate = math.sqrt(noisy.nugget_used_ * noisy.sigma2_)
+    assert estimate == pytest.approx(noise_sd * np.ptp(truth), rel=0.25)
+    error = {name: np.sqrt(np.mean((m.predict(x_test) - smooth(x_test)) ** 2)) for name, m in
+             (("noisy", noisy), ("plain", plain))}
+    assert error["noisy"] < 0.7 * error["plain"]
+    # it regresses: the training residuals are of the noise's size, not the interpolant's zero
+    assert np.std(y - noisy.predict(x)) > 0.5 * noise_sd * np.ptp(truth)
+    again = Kriging.from_dict(json.loads(json.dumps(noisy.to_dict(), default=lambda a: a.tolist())))
+    assert again.noise_bounds == (1e-10, 1e-1) and again.nugget_used_ == noisy.nugget_used_
+    np.testing.assert_array_equal(again.predict(x_test), noisy.predict(x_test))
+
+
+def test_noise_bounds_are_checked():
+    with pytest.raises(ValueError, match="noise_bounds must be"):
+        Kriging(noise_bounds=(1e-2, 1e-4))
+    with pytest.raises(ValueError, match=r"nugget must be in \[0, 1e-06\]"):
+        Kriging(nugget=1e-3)
+    Kriging(nugget=1e-3, noise_bounds=(1e-10, 1e-2))  # an estimate, used as given with theta
+
+
 def test_optimised_fit_beats_fixed_theta_in_likelihood():
     x = sample(40, 13)
     y = smooth(x)

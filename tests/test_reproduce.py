@@ -46,6 +46,11 @@ def test_report_has_the_documented_structure(study):
         assert (out / name).stat().st_size > 0, name
     md = (out / "report.md").read_text()
     assert "| Fy_N |" in md and "study" in md
+    sens = on_disk["ef_sensitivity"]  # every load offset once, the worst named in report.md
+    assert sens["fraction"] == 0.1 and list(sens["per_load"]) == ["Fx", "Fy", "Fz", "Tx", "Ty", "Tz"]
+    assert sens["worst"]["ratio"] == max(r["worst_ratio"] for r in sens["per_load"].values())
+    assert json.loads((out / "ef_sensitivity" / "sensitivity.json").read_text()) == sens
+    assert "## How sensitive the EF baseline is" in md and sens["worst"]["figure"] in md
 
 
 def test_the_ef_check_at_the_surrogate_states_is_what_its_files_say(study):
@@ -112,8 +117,8 @@ def test_second_run_reuses_every_stage_and_says_so(study, capsys):
     out, first = study
     again = reproduce(out, SMALL, workers=1, progress=True)
     printed = capsys.readouterr().out
-    assert again["reused_stages"] == ["ef_simulation", "surrogate_build", "surrogate_simulation"]
-    assert printed.count("reusing") == 3
+    assert again["reused_stages"] == ["ef_simulation", "ef_sensitivity", "surrogate_build", "surrogate_simulation"]
+    assert printed.count("reusing") == 4
     # reused stages are read back from their CSV files (12 significant digits)
     assert again["rmse"] == pytest.approx(first["rmse"], rel=1e-9, abs=1e-9)
 
@@ -129,7 +134,7 @@ def test_an_interrupted_build_resumes_from_its_store(study, tmp_path):
     (copy / "surrogate_model" / "stage.json").unlink()
     shutil.rmtree(copy / "surrogate_simulation")
     again = reproduce(copy, SMALL, workers=1, progress=False)
-    assert again["reused_stages"] == ["ef_simulation"]
+    assert again["reused_stages"] == ["ef_simulation", "ef_sensitivity"]
     build = json.loads((copy / "surrogate_model" / "build_report.json").read_text())
     assert build["n_resumed_from_store"] == build["n_static_analyses"] > 0
     assert again["rmse"] == first["rmse"]
@@ -210,9 +215,10 @@ def test_reduced_study_on_the_real_implant_completes_the_cycle(dm_dir, tmp_path)
     implant = ImplantSpec(kind="files", femoral=str(dm_dir / "femoral_component_contact.stl"),
                           insert=str(dm_dir / "tibial_insert_contact.stl"), units="m", seat=True,
                           axes=DM_AXES)
-    # two refinement rounds (the default's six cost ~3 minutes here; the full study: docs)
+    # one refinement round (with none this small surrogate runs away at 53 % of the cycle; the
+    # default's six cost ~3 minutes here; the full study: docs)
     settings = StudySettings(contact=ContactSpec(implant=implant, grid=(31, 17)),
-                             build={**SMALL.build, "refine": {"rounds": 2}})
+                             build={**SMALL.build, "refine": {"rounds": 1}}, sensitivity_fraction=None)
     report = reproduce(tmp_path, settings, workers=1, progress=False)
     assert report["surrogate_simulation"] == {"status": "ok", "message": "", "complete": True}
     assert report["compared_t_span_s"] == [0.0, 1.0]
@@ -220,8 +226,8 @@ def test_reduced_study_on_the_real_implant_completes_the_cycle(dm_dir, tmp_path)
     assert report["speedup"] > 1.0
     for name in ("report.md", "figure1.png"):
         assert (tmp_path / name).stat().st_size > 0
-    # measured at this size: RMSE Fy 9.7 N, xt 0.17 mm, zt 0.12 mm, yr 0.21 deg (the backwards pair
-    # gave Fy 62 N, xt 1.0 mm); about 3x margin
+    # measured at this size: RMSE Fy 10.4 N, xt 0.04 mm, zt 0.06 mm, yr 0.27 deg (the backwards
+    # pair gave Fy 62 N, xt 1.0 mm); 2-3x margin
     assert report["rmse"]["Fy_N"] < 30.0
     assert max(report["rmse"][c] for c in ("xt_mm", "yt_mm", "zt_mm")) < 0.5
     assert max(report["rmse"][c] for c in ("xr_deg", "yr_deg")) < 0.6
@@ -240,7 +246,7 @@ def test_the_fallback_run_reuses_the_study_and_counts_what_went_to_ef(study, tmp
     settings = StudySettings(contact=SMALL.contact, build=SMALL.build, fallback_tolerance=0.5)
     assert settings.stage_key("surrogate_simulation") == SMALL.stage_key("surrogate_simulation")
     report = reproduce(copy, settings, workers=1, progress=False)
-    assert report["reused_stages"] == ["ef_simulation", "surrogate_build", "surrogate_simulation"]
+    assert report["reused_stages"] == ["ef_simulation", "ef_sensitivity", "surrogate_build", "surrogate_simulation"]
     fb = report["fallback"]
     st = fb["statistics"]
     assert st["queries"] > 0 and st["fallbacks"] == st["fallbacks_above_tolerance"] + st["fallbacks_outside_box"]

@@ -271,3 +271,27 @@ def test_reference_stage_compressed_per_output_without_shared_kernels_or_not_at_
     np.testing.assert_array_equal(back.loads(q), full.loads(q))
     with pytest.raises(ValueError, match="reference_tolerance"):
         replace(TINY, reference_tolerance=0.0)
+
+
+def test_estimated_noise_is_within_its_bounds_stored_and_off_for_the_seed_method(tmp_path):
+    """noise_bounds: the final models' nuggets are maximum-likelihood estimates inside the
+    bounds, one per shared kernel; a saved model keeps them and its loads exactly; the seed
+    method (the study's interpolating Kriging) and the default leave them fixed."""
+    from dataclasses import replace
+
+    bounds = (1e-10, 1e-3)
+    model, _ = build_surrogate(synthetic_baseline(MODEL, n=41), MODEL, tmp_path / "m", replace(TINY, noise_bounds=bounds),
+                               executor=SerialExecutor(), progress=False)
+    kriging = {**model.forward, **model.inverse}
+    for name, k in kriging.items():
+        assert k.noise_bounds == bounds and bounds[0] <= k.nugget_used_ <= bounds[1], name
+    assert kriging["Fx"].nugget_used_ == kriging["Tz"].nugget_used_  # one stage, one kernel, one nugget
+    assert len({k.nugget_used_ for k in kriging.values()}) > 1  # estimated, not the fixed value
+    back = load_surrogate(tmp_path / "m")
+    assert {n: k.nugget_used_ for n, k in {**back.forward, **back.inverse}.items()} == \
+        {n: k.nugget_used_ for n, k in kriging.items()}
+    q = _centre(model)
+    np.testing.assert_array_equal(back.loads(q), model.loads(q))
+    assert BuildSettings().noise_bounds is None and BuildSettings.for_method("seed").noise_bounds is None
+    with pytest.raises(ValueError, match="noise_bounds"):
+        replace(TINY, noise_bounds=(1e-2, 1e-4))

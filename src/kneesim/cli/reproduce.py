@@ -44,6 +44,10 @@ def add_parser(subparsers) -> None:
                    help="also run the surrogate with the EF fallback: queries whose error estimate exceeds FACTOR x "
                         "half the seed max-error bound (1: 7.5 N, 125 N·mm), or outside the training box, go to "
                         "EF; the report says how many did (default: no fallback run)")
+    p.add_argument("--sensitivity", type=float, default=0.1, metavar="FRACTION",
+                   help="rerun the EF baseline with each load offset by FRACTION of its seed RMSE bound (0.1: "
+                        "0.3 N, 11 N·mm) and report how much of each seed bound that alone uses: six more EF "
+                        "cycles (default 0.1; 0: skip)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (e.g. tcp://host:8786)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -67,10 +71,14 @@ def run(args) -> int:
     if args.method == "seed":
         build["refine"] = {"rounds": 0}
         build["max_fit_points"] = None
+        build["noise_bounds"] = None
     elif args.refine_rounds is not None:
         build["refine"] = {"rounds": args.refine_rounds}
     if args.fallback is not None:
         check_fallback_factor(args.fallback)
+    if not (0.0 <= args.sensitivity < 1.0):
+        raise CliError(f"--sensitivity {args.sensitivity}: must be in [0, 1) (a fraction of the seed RMSE bounds; "
+                       "0 skips the check)")
     settings = StudySettings(
         contact=contact_spec_from_args(args),
         profile_csv=str(args.profile.resolve()) if args.profile else None,
@@ -78,6 +86,7 @@ def run(args) -> int:
         cycles=args.cycles,
         build=build,
         fallback_tolerance=args.fallback,
+        sensitivity_fraction=args.sensitivity or None,
     )
     try:
         report = reproduce(args.out, settings, workers=args.workers, scheduler=args.scheduler,
@@ -89,6 +98,8 @@ def run(args) -> int:
                       "speedup": None if report["speedup"] is None else round(report["speedup"], 1),
                       "surrogate_simulation": report["surrogate_simulation"],
                       "all_seed_bounds_met": check["all_met"],
+                      **({} if report.get("ef_sensitivity") is None else {
+                          "ef_sensitivity_worst": report["ef_sensitivity"]["worst"]}),
                       **({} if report.get("fallback") is None else {"fallback": {
                           k: report["fallback"][k] for k in ("statistics", "speedup", "figures_met")}})},
                      indent=2))

@@ -99,6 +99,26 @@ def _ef_check_lines(report: dict) -> list[str]:
 _LOADS = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
 
 
+def _sensitivity_lines(report: dict) -> list[str]:
+    """How much of the seed bounds a small constant load error alone uses, as Markdown."""
+    sens = report.get("ef_sensitivity")
+    if not sens:
+        return []
+    worst = sens["worst"]
+    unit = {"Fx": "N", "Fy": "N", "Fz": "N"}
+    lines = ["", "## How sensitive the EF baseline is", "",
+             f"The EF run rerun with one load offset by a constant {sens['fraction']:g} of its seed RMSE bound, "
+             "against the EF run itself (error / seed bound; 1 uses the whole bound). The largest: "
+             f"{worst['ratio']:.2f} of {worst['figure']} from {sens['per_load'][worst['load']]['offset']:g} "
+             f"{unit.get(worst['load'], 'N·mm')} in {worst['load']}. A surrogate whose loads are off by that much "
+             "at the wrong moment cannot do better than this, however accurate it is elsewhere.", "",
+             "| offset load | offset | status | worst figure | error / bound |", "| --- | --- | --- | --- | --- |"]
+    for name, row in sens["per_load"].items():
+        lines.append(f"| {name} | {row['offset']:g} {unit.get(name, 'N·mm')} | {row['status']} | "
+                     f"{row['worst_figure']} | {row['worst_ratio']:.2f} |")
+    return lines
+
+
 def render_markdown(report: dict) -> str:
     """The report as Markdown: errors, CPU time and sampling, each beside the study's value."""
     seed = report["seed_bounds"]
@@ -145,6 +165,7 @@ def render_markdown(report: dict) -> str:
     for key, value in report["sampling"].items():
         lines.append(f"| {key} | {SEED_SAMPLING.get(key, '-')} | {value} |")
     lines += _ef_check_lines(report)
+    lines += _sensitivity_lines(report)
     if report.get("out_of_box_queries") is not None:
         lines += ["", f"Surrogate queries outside its training box during the simulation: "
                       f"{report['out_of_box_queries']} of {report.get('surrogate_queries', '?')}."]

@@ -40,7 +40,9 @@ class StudySettings:
     :class:`kneesim.surrogate.build.BuildSettings`. fallback_tolerance: None (default), or run a
     further surrogate simulation with the EF fallback (:class:`kneesim.surrogate.fallback.FallbackContactModel`)
     at this factor (-) on half the seed max-error bound per load (:func:`kneesim.surrogate.fallback.fallback_tolerance`),
-    reported beside the plain one.
+    reported beside the plain one. sensitivity_fraction: rerun the EF baseline with each load
+    offset by this fraction of its seed RMSE bound and report how much of each seed bound that
+    alone uses (:mod:`kneesim.study.baseline_sensitivity`: six more EF cycles); None: skip.
     """
 
     contact: ContactSpec = field(default_factory=ContactSpec)
@@ -50,6 +52,7 @@ class StudySettings:
     simulation: dict = field(default_factory=dict)
     build: dict = field(default_factory=dict)
     fallback_tolerance: float | None = None
+    sensitivity_fraction: float | None = 0.1
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -67,6 +70,7 @@ class StudySettings:
         parts["surrogate_build"] = parts["ef_simulation"] + ["build"]
         parts["surrogate_simulation"] = parts["surrogate_build"]
         parts["fallback_simulation"] = parts["surrogate_build"] + ["fallback_tolerance"]
+        parts["ef_sensitivity"] = parts["ef_simulation"] + ["sensitivity_fraction"]
         blob = json.dumps({k: d[k] for k in parts[stage]}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -181,6 +185,12 @@ def reproduce(
         "stage 1/4 EF simulation", out_dir / "ef_simulation", settings.stage_key("ef_simulation"),
         ef_model, run, progress, {**summary_extra, "contact_model": "ef"}, reused)
 
+    # 1b. how much of each seed bound a small load error alone uses on this implant
+    sensitivity = None
+    if settings.sensitivity_fraction is not None:
+        sensitivity = _sensitivity_stage(out_dir / "ef_sensitivity", settings.stage_key("ef_sensitivity"), ef_model,
+                                         ef_result, run, settings.sensitivity_fraction, progress, reused)
+
     # 2. surrogate build
     model_dir, key = out_dir / "surrogate_model", settings.stage_key("surrogate_build")
     if _stage_done(model_dir, key):
@@ -265,6 +275,7 @@ def reproduce(
         "refinement": _refinement_summary(build_report.get("refinement")),
         "n_training": build_report.get("n_training", build_report.get("n_accepted")),
         "fallback": None if fallback is None else _fallback_summary(ef_result, fb_result, fb_summary, timing, cpu, fallback),
+        "ef_sensitivity": sensitivity,
         "out_of_box_queries": sur_summary.get("out_of_box_queries"),
         "surrogate_queries": sur_summary.get("surrogate_queries"),
         "peak_axial_load": {"time_s": float(ef_result.time_s[peak]),
@@ -282,6 +293,29 @@ def reproduce(
         write_report_json(report, stage)
         write_report_md({**report, "seed_bounds": report["seed_bounds"]["check"]}, stage)
     return report
+
+
+def _sensitivity_stage(stage_dir: Path, key: str, ef_model, ef_result, run: dict, fraction: float,
+                       progress: bool, reused: list) -> dict:
+    """:func:`kneesim.study.baseline_sensitivity.baseline_sensitivity` into
+    ``stage_dir/sensitivity.json`` (deterministic: reused when its settings match)."""
+    from kneesim.study.baseline_sensitivity import baseline_sensitivity
+
+    path = stage_dir / "sensitivity.json"
+    if _stage_done(stage_dir, key) and path.exists():
+        _log(f"EF baseline sensitivity: reusing {path}", progress)
+        reused.append(stage_dir.name)
+        return json.loads(path.read_text())
+    _log(f"EF baseline sensitivity (six EF runs, each with one load offset by {fraction:g} of its seed RMSE bound)",
+         progress)
+    result = baseline_sensitivity(ef_model, ef_result, run, fraction)
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    (stage_dir / "stage.json").unlink(missing_ok=True)
+    tmp = stage_dir / "sensitivity.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2) + "\n")
+    tmp.replace(path)
+    _mark_done(stage_dir, key, {"worst": result["worst"]})
+    return result
 
 
 def _fallback_summary(ef_result, fb_result, fb_summary: dict, timing: dict, cpu: dict, fallback) -> dict:

@@ -67,7 +67,8 @@ MAX_CANDIDATES = 100_000
 MAX_TRAINING_POINTS = 10_000
 # BuildSettings fields that change neither which static analyses run nor their start points.
 _NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
-                       "fit_initial_forward", "refine", "kernel_sharing", "max_fit_points", "reference_tolerance")
+                       "fit_initial_forward", "refine", "kernel_sharing", "max_fit_points", "reference_tolerance",
+                       "noise_bounds")
 METHODS = ("refined", "seed")
 TUBE_STORE = "tube_store.jsonl"
 KERNEL_SHARING = ("none", "stage")
@@ -86,7 +87,11 @@ class BuildSettings:
     nested-prefix Hammersley variant. seed: Kriging multi-start seed. trends, correlations: the
     CV candidates of the final models. initial_trend, initial_correlation: the initial models'
     choice (the study's cubic + Gaussian). fit_initial_forward: also fit initial Fy, Tx models.
-    n_starts, nugget: Kriging options. static: :class:`StaticSettings` of the solver.
+    n_starts, nugget: Kriging options. noise_bounds: None (default: the final models
+    interpolate, as the study's), or (min, max): their nugget is a noise variance estimated by
+    maximum likelihood within these bounds, relative to each process variance
+    (:class:`kneesim.surrogate.kriging.Kriging`), for EF loads that carry noise of their own
+    (what it did on the implant family: docs/surrogate.md, "Noise"). static: :class:`StaticSettings` of the solver.
     reference_load: fit the forward Fy, Tx models on the pose measured from the reference-load
     pose (mid-range Fy and Tx of the baseline; see :mod:`kneesim.surrogate.model`) - True by
     default because raw-pose forward models are ~20x less accurate; False: the raw pose.
@@ -132,6 +137,7 @@ class BuildSettings:
     fit_initial_forward: bool = False
     n_starts: int = 4
     nugget: float = 1e-10
+    noise_bounds: tuple | None = None
     reference_load: bool = True
     load_ratio_pad: float | None = 0.1
     static: StaticSettings = field(default_factory=StaticSettings)
@@ -150,6 +156,12 @@ class BuildSettings:
         if self.max_fit_points is not None and (int(self.max_fit_points) != self.max_fit_points or self.max_fit_points < 2):
             raise ValueError(f"BuildSettings.max_fit_points must be an integer >= 2 or None, got {self.max_fit_points!r}")
         object.__setattr__(self, "trends", tuple(int(t) for t in self.trends))
+        if self.noise_bounds is not None:
+            nb = tuple(float(v) for v in self.noise_bounds)
+            if len(nb) != 2 or not (0.0 < nb[0] < nb[1] < 1.0):
+                raise ValueError(f"BuildSettings.noise_bounds must be None or (min, max) with 0 < min < max < 1, "
+                                 f"got {self.noise_bounds!r}")
+            object.__setattr__(self, "noise_bounds", nb)
         object.__setattr__(self, "correlations", tuple(str(c) for c in self.correlations))
         if not (1 <= self.n_initial <= self.n_candidates):
             raise ValueError(f"BuildSettings: need 1 <= n_initial ({self.n_initial}) <= n_candidates ({self.n_candidates})")
@@ -178,6 +190,7 @@ class BuildSettings:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["trends"], d["correlations"] = list(self.trends), list(self.correlations)
+        d["noise_bounds"] = None if self.noise_bounds is None else list(self.noise_bounds)
         return d
 
     @classmethod
@@ -190,6 +203,7 @@ class BuildSettings:
         if method == "seed":  # every accepted point, no refinement
             fields_["refine"] = {**RefineSettings().to_dict(), **(fields_.get("refine") or {}), "rounds": 0}
             fields_.setdefault("max_fit_points", None)
+            fields_.setdefault("noise_bounds", None)  # the study's Kriging interpolates
         return cls(**fields_)
 
     @classmethod
@@ -508,6 +522,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     else:
         final_fit = _fit_outputs
     jobs = _inverse_jobs(tr, space)
+    kw = {**kw, "noise_bounds": settings.noise_bounds}  # the final models (the initial ones are the study's)
     models, cv_table, chosen = final_fit(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
     reference, ref_models = None, None
     if settings.reference_load:

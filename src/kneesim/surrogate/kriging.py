@@ -33,6 +33,12 @@ Conventions (all in the unit box, see docs/kriging.md):
   up to 1e-6 and the value used is stored (``nugget_used``). The training residual is exactly
   y_i - yhat(x_i) = nugget_used * alpha_i (its size, and why not a larger default:
   docs/kriging.md).
+- Noise: with ``noise_bounds=(lo, hi)`` the nugget is instead a noise variance (relative to the
+  process variance) estimated by maximum likelihood together with the length scales, within
+  those bounds: the model then regresses rather than interpolates, for outputs whose training
+  values carry noise of their own (EF loads on a faceted mesh: near-duplicate points with
+  values a few N apart otherwise force a wiggling interpolant; docs/kriging.md, "Noise").
+  ``predict`` and ``predict_sd`` are those of the latent (noise-free) function.
 """
 from __future__ import annotations
 
@@ -66,7 +72,8 @@ EXTRAPOLATIONS = ("linear", "kriging")
 _CODE = {"gaussian": 0, "exponential": 1, "matern52": 2}
 _SQRT5 = math.sqrt(5.0)
 _FORMAT = "kneesim.kriging"
-_FORMAT_VERSION = 2  # 2: "support" (None, or how a compressed model was made: compress_shared)
+_FORMAT_VERSION = 3  # 2: "support" (None, or how a compressed model was made: compress_shared);
+# 3: "noise_bounds" (None: the nugget was fixed, as in every older file)
 _MAX_NUGGET = 1e-6
 # Continuation modes per input past the box (Kriging._continuation_codes; packed records carry
 # them): the gradient as it is, slope 0 (the value at the face), at least as steep as a limit.
@@ -204,48 +211,58 @@ def _cho_inverse(chol: np.ndarray) -> np.ndarray:
 
 
 class _Objective:
-    """Negative profile log-likelihood and its analytic gradient in log(theta).
+    """Negative profile log-likelihood and its analytic gradient in log(theta), and with
+    ``noise`` in log(nugget) as a last parameter.
 
     J = n/2 log(sigma2) + 1/2 log det R, and with alpha = R^-1 (y - F beta),
     dJ/dlog(theta_k) = 1/2 sum_ij (R^-1 - alpha alpha^T / sigma2)_ij dR_ij/dlog(theta_k)
-    (the GLS beta is stationary, so it does not contribute: envelope theorem).
+    (the GLS beta is stationary, so it does not contribute: envelope theorem); R's diagonal
+    carries the nugget nu, so dJ/dlog(nu) = nu/2 tr(R^-1 - alpha alpha^T / sigma2).
     """
 
-    def __init__(self, code, dist_pow, f, ys, nugget):
+    def __init__(self, code, dist_pow, f, ys, nugget, noise: bool = False):
         self.code, self.dist_pow, self.f, self.ys, self.nugget = code, dist_pow, f, ys, nugget
+        self.noise = noise
         self.d = dist_pow.shape[0]
         self.flat = dist_pow.reshape(self.d, -1)
         self.power = 1 if code == 1 else 2
         self.best = (math.inf, None)
         self.evaluations = 0
 
-    def value(self, log_theta) -> float:
+    def value(self, log_params) -> float:
         """J alone (no gradient: skips the n^3 inverse)."""
-        return self._factor(np.exp(log_theta))[0]
+        return self._factor(np.exp(log_params))[0]
 
-    def _factor(self, theta):
+    def _factor(self, params):
+        theta = params[: self.d]
+        nugget = params[self.d] if self.noise else self.nugget
         scale = theta ** (-self.power)  # (d,)
         s = np.tensordot(scale, self.dist_pow, axes=1)
-        fac = _factorise(self.code, s, self.f, self.ys, self.nugget)
+        fac = _factorise(self.code, s, self.f, self.ys, nugget)
         self.evaluations += 1
         if fac is None:
             return _PENALTY, None, s, scale
         if fac.objective < self.best[0]:
-            self.best = (fac.objective, theta.copy())
+            self.best = (fac.objective, params.copy())
         return fac.objective, fac, s, scale
 
-    def __call__(self, log_theta):
-        """(J, dJ/dlog(theta) (d,))."""
-        _, fac, s, scale = self._factor(np.exp(log_theta))
+    def __call__(self, log_params):
+        """(J, dJ/dlog(params) (d,) or (d + 1,) with noise)."""
+        params = np.exp(log_params)
+        _, fac, s, scale = self._factor(params)
         if fac is None:
-            # push toward shorter length scales, where R is better conditioned
-            return _PENALTY, np.full(self.d, float(self.ys.shape[0]))
+            # push toward shorter length scales (and a larger nugget), where R is better conditioned
+            grad = np.full(log_params.shape[0], float(self.ys.shape[0]))
+            if self.noise:
+                grad[self.d] = -grad[self.d]
+            return _PENALTY, grad
         w = _cho_inverse(fac.chol)
         if self.ys.ndim == 2:  # sum over the K outputs: K R^-1 - sum_k alpha_k alpha_k^T / sigma2_k
             w *= self.ys.shape[1]
             w -= (fac.alpha / fac.sigma2) @ fac.alpha.T
         else:
             w -= np.outer(fac.alpha, fac.alpha) / fac.sigma2
+        noise_grad = 0.5 * params[self.d] * float(np.trace(w)) if self.noise else None
         if self.code == 2:
             r = np.sqrt(s)
             dfac = (5.0 / 3.0) * (1.0 + _SQRT5 * r) * np.exp(-_SQRT5 * r)
@@ -253,6 +270,8 @@ class _Objective:
             dfac = fac.corr
         w *= dfac
         grad = 0.5 * (self.flat @ w.ravel()) * scale
+        if self.noise:
+            grad = np.append(grad, noise_grad)
         return fac.objective, grad
 
 
@@ -279,6 +298,10 @@ class Kriging:
         the others log-normal perturbations of it, seeded by ``seed``).
     seed : seed of the start points.
     nugget : added to the correlation matrix diagonal (relative to the process variance).
+    noise_bounds : None (default: the nugget above, only for conditioning), or (min, max) of a
+        noise variance relative to the process variance, estimated by maximum likelihood with
+        the length scales (module docstring, "Noise"); with ``theta`` given, ``nugget`` is then
+        that estimate, used as it is.
     theta_bounds : (min, max) length scale in unit-box units for the optimisation.
     theta : (d,) fixed length scales: no optimisation (used for comparisons and LOO checks).
     bounds : optional (lower (d,), upper (d,)) input box in input units; default: the training
@@ -314,6 +337,7 @@ class Kriging:
         n_starts: int = 4,
         seed: int = 0,
         nugget: float = 1e-12,
+        noise_bounds=None,
         theta_bounds: tuple[float, float] = (1e-2, 1e1),
         theta=None,
         bounds=None,
@@ -328,8 +352,13 @@ class Kriging:
             raise ValueError(f"Kriging: correlation must be one of {CORRELATIONS}, got {correlation!r}")
         if int(n_starts) != n_starts or n_starts < 1:
             raise ValueError(f"Kriging: n_starts must be a positive integer, got {n_starts!r}")
-        if not (0.0 <= nugget <= _MAX_NUGGET):
-            raise ValueError(f"Kriging: nugget must be in [0, {_MAX_NUGGET}], got {nugget!r}")
+        if noise_bounds is not None:
+            noise_bounds = tuple(float(v) for v in noise_bounds)
+            if len(noise_bounds) != 2 or not (0.0 < noise_bounds[0] < noise_bounds[1] < 1.0):
+                raise ValueError(f"Kriging: noise_bounds must be (min, max) with 0 < min < max < 1, got {noise_bounds!r}")
+        max_nugget = _MAX_NUGGET if noise_bounds is None else noise_bounds[1]
+        if not (0.0 <= nugget <= max_nugget):
+            raise ValueError(f"Kriging: nugget must be in [0, {max_nugget}], got {nugget!r}")
         lo, hi = (float(v) for v in theta_bounds)
         if not (0.0 < lo < hi < math.inf):
             raise ValueError(f"Kriging: theta_bounds must satisfy 0 < min < max, got {theta_bounds!r}")
@@ -338,6 +367,7 @@ class Kriging:
         self.n_starts = int(n_starts)
         self.seed = int(seed)
         self.nugget = float(nugget)
+        self.noise_bounds = noise_bounds
         self.theta_bounds = (lo, hi)
         self.theta = None if theta is None else np.asarray(theta, dtype=np.float64)
         self.bounds = bounds
@@ -380,6 +410,7 @@ class Kriging:
         output's term is n/2 log sigma_k^2 + 1/2 log det R, the sum does not depend on the
         outputs' units). With ``theta`` given, that. Used by :func:`fit_shared`."""
         X, Y, lower, upper = self._checked(X, _check_matrix("Y", Y, 2))
+        self.shared_nugget_ = self.nugget
         if self.theta is not None:
             return self.theta.copy()
         self.lower_, self.upper_ = lower, upper
@@ -392,7 +423,8 @@ class Kriging:
         dist_pow = diff if code == 1 else diff * diff
         del diff
         with self._blas_limit():
-            return self._optimise(code, dist_pow, f, ys, X.shape[1])
+            theta, self.shared_nugget_ = self._optimise(code, dist_pow, f, ys, X.shape[1])
+        return theta
 
     def _checked(self, X, y):
         """(X, y, lower, upper) after the checks of ``fit`` (y: (n,) or (n, K))."""
@@ -441,15 +473,15 @@ class Kriging:
         del diff
 
         self.n_evaluations_ = 0
+        nugget = self.nugget
         if self.theta is not None:
             theta = self.theta.copy()
         else:
-            theta = self._optimise(code, dist_pow, f, ys, d)
+            theta, nugget = self._optimise(code, dist_pow, f, ys, d)
         power = 1 if code == 1 else 2
         s = np.tensordot(theta ** (-power), dist_pow, axes=1)
-        nugget = self.nugget
         fac = _factorise(code, s, f, ys, nugget)
-        while fac is None and nugget < _MAX_NUGGET:
+        while fac is None and nugget < (_MAX_NUGGET if self.noise_bounds is None else self.noise_bounds[1]):
             nugget = max(10.0 * nugget, 1e-12)
             fac = _factorise(code, s, f, ys, nugget)
         if fac is None:
@@ -471,27 +503,45 @@ class Kriging:
         self.fit_s_ = time.perf_counter() - start
         return self
 
-    def _optimise(self, code, dist_pow, f, ys, d) -> np.ndarray:
-        """Multi-start L-BFGS-B in log(theta). Start 0 is the best isotropic theta (a bounded
-        1-D search, no gradients); the other starts perturb it log-normally (sd 0.7, seeded).
-        Starting near the isotropic optimum keeps L-BFGS-B away from the flat plateau at small
-        theta (R ~ I), where independent random starts were seen to stall at once."""
-        objective = _Objective(code, dist_pow, f, ys, self.nugget)
+    def _optimise(self, code, dist_pow, f, ys, d) -> tuple[np.ndarray, float]:
+        """(theta (d,), nugget) by multi-start L-BFGS-B in log(theta) (and log(nugget) with
+        ``noise_bounds``). Start 0 is the best isotropic theta (a bounded 1-D search, no
+        gradients; with noise, the best of three nugget levels); the other starts perturb it
+        log-normally (sd 0.7, seeded). Starting near the isotropic optimum keeps L-BFGS-B away
+        from the flat plateau at small theta (R ~ I), where independent random starts were seen
+        to stall at once."""
+        noise = self.noise_bounds is not None
         log_lo, log_hi = math.log(self.theta_bounds[0]), math.log(self.theta_bounds[1])
-        iso = scipy.optimize.minimize_scalar(
-            lambda t: objective.value(np.full(d, t)),
-            bounds=(log_lo, log_hi), method="bounded", options={"xatol": 0.05},
-        )
+        bounds = [(log_lo, log_hi)] * d
+        if noise:
+            bounds.append(tuple(math.log(v) for v in self.noise_bounds))
+            # the isotropic search at a quarter, half and three quarters of the nugget's log
+            # range: from a small nugget alone, short length scales that fit the noise are a
+            # local optimum L-BFGS-B does not leave
+            levels = [bounds[-1][0] + q * (bounds[-1][1] - bounds[-1][0]) for q in (0.25, 0.5, 0.75)]
+        else:
+            levels = [None]
+        objective = _Objective(code, dist_pow, f, ys, self.nugget, noise)
+        best_iso = None
+        for level in levels:
+            tail = [] if level is None else [level]
+            iso = scipy.optimize.minimize_scalar(
+                lambda t: objective.value(np.array([t] * d + tail)),
+                bounds=(log_lo, log_hi), method="bounded", options={"xatol": 0.05},
+            )
+            if best_iso is None or iso.fun < best_iso[0]:
+                best_iso = (iso.fun, np.array([iso.x] * d + tail))
         rng = np.random.default_rng(self.seed)
-        starts = [np.full(d, iso.x)]
-        starts += [iso.x + rng.normal(0.0, 0.7, d) for _ in range(self.n_starts - 1)]
+        first = best_iso[1]
+        starts = [first] + [first + rng.normal(0.0, 0.7, len(first)) for _ in range(self.n_starts - 1)]
+        lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
         for x0 in starts:
             scipy.optimize.minimize(
                 objective,
-                np.clip(x0, log_lo, log_hi),
+                np.clip(x0, lo, hi),
                 jac=True,
                 method="L-BFGS-B",
-                bounds=[(log_lo, log_hi)] * d,
+                bounds=bounds,
                 options={"maxiter": self.maxiter},
             )
         self.n_evaluations_ = objective.evaluations
@@ -500,7 +550,10 @@ class Kriging:
                 "Kriging: no length scales in theta_bounds gave a positive definite correlation "
                 "matrix; raise nugget or lower theta_bounds"
             )
-        return objective.best[1]
+        best = objective.best[1]
+        if noise:  # exp(log(bound)) can land an ulp outside the bound
+            return best[:d].copy(), float(np.clip(best[d], *self.noise_bounds))
+        return best.copy(), self.nugget
 
     # --------------------------------------------------------------- prediction
     def _require_fitted(self):
@@ -640,7 +693,7 @@ class Kriging:
             # a model loaded by from_dict: refactorise at the stored parameters
             refit = Kriging(
                 trend=self.trend, correlation=self.correlation, nugget=self.nugget_used_,
-                theta=self.theta_, bounds=(self.lower_, self.upper_),
+                noise_bounds=self.noise_bounds, theta=self.theta_, bounds=(self.lower_, self.upper_),
             ).fit(self.X_, self.y_)
             self._fac, self._y_std = refit._fac, refit._y_std
         return self._fac
@@ -658,6 +711,7 @@ class Kriging:
             "seed": self.seed,
             "nugget": self.nugget,
             "nugget_used": float(self.nugget_used_),
+            "noise_bounds": None if self.noise_bounds is None else list(self.noise_bounds),
             "theta_bounds": list(self.theta_bounds),
             "maxiter": self.maxiter,
             "extrapolation": self.extrapolation,
@@ -690,10 +744,13 @@ class Kriging:
                 f"Kriging.from_dict: format_version {data['format_version']} is newer than this "
                 f"kneesim reads ({_FORMAT_VERSION})"
             )
+        if int(data["format_version"]) >= 3 and "noise_bounds" not in data:
+            raise ValueError("Kriging.from_dict: missing key(s) ['noise_bounds']")
+        noise_bounds = data.get("noise_bounds")  # before format 3 the nugget was always fixed
         model = cls(
             trend=int(data["trend"]), correlation=str(data["correlation"]),
             n_starts=int(data.get("n_starts", 4)), seed=int(data.get("seed", 0)),
-            nugget=float(data["nugget"]), theta_bounds=tuple(data.get("theta_bounds", (1e-2, 1e1))),
+            nugget=float(data["nugget"]), noise_bounds=noise_bounds, theta_bounds=tuple(data.get("theta_bounds", (1e-2, 1e1))),
             maxiter=int(data.get("maxiter", 100)),
             # files written before linear extrapolation existed keep the predictor they had
             extrapolation=str(data.get("extrapolation", "kriging")),
@@ -794,6 +851,7 @@ def fit_shared(X, Y, trend: int = 3, correlation: str = "gaussian", trends=None,
     theta = joint.shared_theta(X, Y)
     bounds = (joint.lower_, joint.upper_)
     kw["bounds"] = bounds
+    kw["nugget"] = joint.shared_nugget_  # estimated with theta when noise_bounds is given
     models, rows = [], []
     for k in range(Y.shape[1]):
         best = None
@@ -880,7 +938,7 @@ def compress_shared(models, tolerance: float = 1e-4, regularisation: float = 1e-
         with m._blas_limit():
             sol = np.linalg.lstsq(a, b, rcond=None)[0]
         c = Kriging(trend=m.trend, correlation=m.correlation, n_starts=m.n_starts, seed=m.seed, nugget=m.nugget,
-                    theta_bounds=m.theta_bounds, theta=m.theta_, bounds=(m.lower_, m.upper_), maxiter=m.maxiter,
+                    noise_bounds=m.noise_bounds, theta_bounds=m.theta_bounds, theta=m.theta_, bounds=(m.lower_, m.upper_), maxiter=m.maxiter,
                     extrapolation=m.extrapolation, continuation=m.continuation, blas_threads=m.blas_threads)
         c.lower_, c.upper_, c.exponents_, c.theta_ = m.lower_.copy(), m.upper_.copy(), m.exponents_.copy(), m.theta_.copy()
         c.nugget_used_, c.sigma2_, c.neg_log_likelihood_ = m.nugget_used_, m.sigma2_, math.nan

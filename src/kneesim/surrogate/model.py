@@ -83,8 +83,8 @@ FORMAT = "kneesim.surrogate"
 # 2: "reference_load"; 3: "load_ratio_box"; 4: "checksums" over every key, every setting stored;
 # 5: the reference-stage models ("yt_ref", "xr_ref", role "reference") stored apart from the
 # inverse ones, and each model's "support" (older files are refused: what they lack would have
-# to be defaulted)
-FORMAT_VERSION = 5
+# to be defaulted); 6: each model's "noise_bounds" (Kriging format 3: a nugget estimated as noise)
+FORMAT_VERSION = 6
 INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
 POSE_INPUTS = ("xt", "yt", "zt", "xr", "yr", "zr")
 LOAD_NAMES_6 = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")  # the columns of loads()
@@ -459,7 +459,7 @@ KRIGING_SCALARS = {
     "format": str, "format_version": int, "trend": int, "correlation": str, "n_starts": int, "seed": int,
     "nugget": float, "nugget_used": float, "theta_bounds": list, "maxiter": int, "extrapolation": str,
     "continuation": (list, type(None)), "neg_log_likelihood": float, "sigma2": float,
-    "support": (dict, type(None)),
+    "support": (dict, type(None)), "noise_bounds": (list, type(None)),
 }
 KRIGING_ARRAYS = ("X", "alpha", "beta", "exponents", "lower", "theta", "upper", "y")
 

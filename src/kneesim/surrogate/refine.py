@@ -337,6 +337,7 @@ def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor
         if settings.refit == "fixed":  # the same physical length scales in the new box
             lower, upper = options["bounds"]
             o["theta"] = old[name].theta_ * (old[name].upper_ - old[name].lower_) / (np.asarray(upper) - np.asarray(lower))
+            o["nugget"] = old[name].nugget_used_  # and its noise estimate, if it has one
         tasks[name] = (X, y, o)
     if executor is None:
         out = {name: Kriging.from_dict(_fit_task(*t)) for name, t in tasks.items()}

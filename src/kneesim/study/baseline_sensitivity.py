@@ -1,0 +1,85 @@
+"""How much of each seed bound a small, known contact-load error already uses on this implant.
+
+The seed's bounds compare two dynamic simulations, so they measure the surrogate's load errors
+through the machine's dynamics, which may amplify them: a free varus-valgus or a soft IE
+restraint turns a small load error into a shifted motion, and a shifted fast transient into a
+large maximum error. How much depends on the implant and the loading, not on the surrogate.
+This check measures it with the EF model itself: the EF baseline is rerun with one load
+offset by a small constant (by default a tenth of its seed RMSE bound: 0.3 N or 11 N·mm) and
+compared with the unperturbed baseline by the same 24 figures. A ratio near 1 says that a
+surrogate with errors of that size, however accurate otherwise, cannot meet that bound; the
+report then states the error level the bounds really ask for (docs/surrogate.md, "How
+sensitive the baseline is").
+
+Why a constant offset: it is the simplest error a surrogate makes (a bias) and needs no model
+of its own; the response is measured, not linearised, because the maximum-error figures come
+from fast transients where the dynamics are far from linear.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kneesim.contact.base import ContactModel
+from kneesim.study.bounds import figure_ratios
+from kneesim.study.compare import compare
+from kneesim.surrogate.targets import LOAD_NAMES, SEED_RMSE_BOUND
+
+
+class OffsetContact(ContactModel):
+    """``model``'s loads plus a constant ``offset`` (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at every
+    pose; its static guess is the model's own."""
+
+    __slots__ = ("model", "offset")
+
+    def __init__(self, model: ContactModel, offset):
+        self.model = model
+        self.offset = np.asarray(offset, dtype=float).reshape(6)
+
+    def loads(self, pose) -> np.ndarray:
+        return self.model.loads(pose) + self.offset
+
+    def static_guess(self):
+        return self.model.static_guess()
+
+
+def offsets(fraction: float) -> dict:
+    """{load name: offset (6,)} - one load at a time, ``fraction`` x its seed RMSE bound."""
+    out = {}
+    for k, name in enumerate(LOAD_NAMES):
+        v = np.zeros(6)
+        v[k] = fraction * SEED_RMSE_BOUND[name]
+        out[name] = v
+    return out
+
+
+def baseline_sensitivity(ef_model, ef_result, run: dict, fraction: float = 0.1, loads=LOAD_NAMES) -> dict:
+    """Rerun the EF baseline ``ef_result`` (its run: ``run``, keyword arguments of
+    :func:`kneesim.dynamics.simulate.simulate`) once per load with that load offset by
+    ``fraction`` x its seed RMSE bound, and compare each with the baseline (``loads``: which of
+    Fx..Tz, one run each; default all six).
+
+    Returns {"fraction", "per_load": {name: {"offset" (N or N·mm), "status", "figure_ratios"
+    {figure: error / seed bound}, "worst_figure", "worst_ratio"}}, "worst": {"load", "figure",
+    "ratio"}}: the largest share of any bound that one such offset used. A run that did not
+    finish has status "diverged" (its figures are then over the part it covered)."""
+    from kneesim.dynamics.simulate import simulate
+
+    if not (0.0 < fraction < 1.0):
+        raise ValueError(f"baseline_sensitivity: fraction must be in (0, 1), got {fraction!r}")
+    unknown = sorted(set(loads) - set(LOAD_NAMES))
+    if unknown or not loads:
+        raise ValueError(f"baseline_sensitivity: loads must be some of {LOAD_NAMES}, got {tuple(loads)}")
+    per_load = {}
+    for name, offset in offsets(fraction).items():
+        if name not in loads:
+            continue
+        result = simulate(OffsetContact(ef_model, offset), progress=False, **run)
+        ratios = figure_ratios(compare(ef_result, result))
+        worst = max(ratios, key=ratios.get)
+        per_load[name] = {"offset": float(offset[LOAD_NAMES.index(name)]), "status": result.status,
+                          "figure_ratios": ratios, "worst_figure": worst, "worst_ratio": float(ratios[worst])}
+    load = max(per_load, key=lambda n: per_load[n]["worst_ratio"])
+    return {"fraction": float(fraction), "per_load": per_load,
+            "worst": {"load": load, "figure": per_load[load]["worst_figure"],
+                      "ratio": per_load[load]["worst_ratio"]}}
