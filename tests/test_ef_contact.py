@@ -7,6 +7,7 @@ facets lie inside the true sphere by at most ~e^2/(8R) (e = edge), which lowers 
 
 from __future__ import annotations
 
+import json
 import pickle
 
 import numpy as np
@@ -402,3 +403,26 @@ def test_linear_quadrature_converges_faster_with_the_grid(builtin_pair):
 def test_bad_quadrature_rejected():
     with pytest.raises(ValueError, match="quadrature"):
         EFParameters(quadrature="gauss")
+
+
+def test_a_contact_recipe_holds_every_default_so_fingerprints_see_them():
+    """ContactSpec.ef and a builtin ImplantSpec.params are resolved to every field: a recipe
+    that names a default and one that leaves it out are the same recipe (same key, hence the
+    same stores), and a different value is a different one."""
+    from dataclasses import asdict
+
+    from kneesim.contact.spec import ContactSpec, ImplantSpec
+    from kneesim.geometry.parametric import ParametricImplant
+
+    plain = ContactSpec()
+    assert plain.ef == asdict(EFParameters()) and plain.implant.params == asdict(ParametricImplant())
+    named = ContactSpec(ef={"modulus_mpa": EFParameters().modulus_mpa},
+                        implant=ImplantSpec(params={"condyle_spacing_mm": ParametricImplant().condyle_spacing_mm}))
+    assert named == plain and named.key() == plain.key()
+    assert ContactSpec.from_dict(json.loads(plain.key())) == plain
+    assert ContactSpec(ef={"thickness_mm": 7.0}).key() != plain.key()
+    with pytest.raises(ValueError, match="ContactSpec.ef: .*modulus"):
+        ContactSpec(ef={"modulus": 500.0})
+    with pytest.raises(ValueError, match="ImplantSpec.params"):
+        ImplantSpec(params={"spacing": 1.0})
+    assert ImplantSpec(kind="files", femoral="f.stl", insert="i.stl").params == {}  # files: nothing to resolve

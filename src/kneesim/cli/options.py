@@ -89,7 +89,10 @@ def contact_spec_from_args(args):
                        f"{MAX_ELEMENTS_PER_COMPARTMENT} (the study used 63x35 = 2205)")
     ef = {k: v for k, v in (("modulus_mpa", args.modulus_mpa), ("poisson", args.poisson),
                             ("thickness_mm", args.thickness_mm), ("law", args.law)) if v is not None}
-    return ContactSpec(implant=implant, ef=ef, grid=(n, m))
+    try:  # the recipe validates the EF parameters as it resolves them
+        return ContactSpec(implant=implant, ef=ef, grid=(n, m))
+    except ValueError as exc:
+        raise CliError(f"EF material: {exc}") from None
 
 
 def _flexion_axis_arg(text):

@@ -15,7 +15,12 @@ from dataclasses import asdict, dataclass, field
 @dataclass(frozen=True)
 class ImplantSpec:
     """kind: ``"builtin"`` (the parametric implant; ``params`` overrides its defaults) or
-    ``"files"`` (``femoral``/``insert`` STL paths, ``units`` "mm"|"m", ``seat``, ``mirror``)."""
+    ``"files"`` (``femoral``/``insert`` STL paths, ``units`` "mm"|"m", ``seat``, ``mirror``).
+
+    A builtin recipe holds every parameter, the defaults resolved (``params`` names them all
+    after construction): the recipe goes into store fingerprints and stage keys, so a default
+    that changes in a later kneesim changes them too, and no store built from other geometry is
+    reused."""
 
     kind: str = "builtin"
     params: dict = field(default_factory=dict)
@@ -29,6 +34,16 @@ class ImplantSpec:
     check_orientation: bool = True
     flexion_axis: str | tuple = "auto"
     seat_load_n: float = 5.0
+
+    def __post_init__(self):
+        if self.kind == "builtin":
+            from kneesim.geometry.parametric import ParametricImplant
+
+            try:
+                resolved = asdict(ParametricImplant(**self.params))
+            except TypeError as exc:
+                raise ValueError(f"ImplantSpec.params: {exc} (the fields of ParametricImplant)") from exc
+            object.__setattr__(self, "params", resolved)
 
     def build(self):
         """The :class:`kneesim.geometry.implant.Implant` this recipe describes, seated at first
@@ -52,11 +67,21 @@ class ImplantSpec:
 @dataclass(frozen=True)
 class ContactSpec:
     """implant: :class:`ImplantSpec`. ef: :class:`kneesim.contact.ef.EFParameters` fields
-    (modulus_mpa, poisson, thickness_mm, law). grid: elements per compartment (AP, ML)."""
+    (modulus_mpa, poisson, thickness_mm, law, ...; every field after construction, the defaults
+    resolved, for the reason :class:`ImplantSpec` gives). grid: elements per compartment (AP, ML)."""
 
     implant: ImplantSpec = field(default_factory=ImplantSpec)
     ef: dict = field(default_factory=dict)
     grid: tuple[int, int] = (63, 35)
+
+    def __post_init__(self):
+        from kneesim.contact.ef import EFParameters
+
+        try:
+            resolved = asdict(EFParameters(**self.ef))
+        except TypeError as exc:
+            raise ValueError(f"ContactSpec.ef: {exc} (the fields of EFParameters)") from exc
+        object.__setattr__(self, "ef", resolved)
 
     def to_dict(self) -> dict:
         d = asdict(self)
