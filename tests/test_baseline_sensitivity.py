@@ -52,6 +52,23 @@ def test_small_offsets_act_linearly(runs):
     assert compared >= 8
 
 
+def test_the_grid_check_of_the_same_model_is_exactly_the_baseline():
+    base = simulate(MODEL, progress=False)
+    sens = baseline_sensitivity(MODEL, base, {}, 0.1, loads=("Fx",), refined_model=MODEL, refined_grid=(9, 5))
+    grid = sens["grid"]
+    assert grid["grid"] == [9, 5] and grid["status"] == "ok"
+    assert grid["figures_met"] == 24 and grid["worst_ratio"] == 0.0
+    assert "grid" not in baseline_sensitivity(MODEL, base, {}, 0.1, loads=("Fx",))
+
+
+def test_refined_grid_doubles_the_elements_keeping_the_aspect():
+    from kneesim.study.reproduce import refined_grid
+
+    assert refined_grid((63, 35), 2.0) == (89, 49)
+    assert refined_grid((31, 17), 2.0) == (44, 24)
+    assert refined_grid((63, 35), 1.0) == (63, 35)
+
+
 def test_bad_fractions_and_loads_are_refused():
     with pytest.raises(ValueError, match="fraction must be in"):
         baseline_sensitivity(MODEL, None, {}, 0.0)

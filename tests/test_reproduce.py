@@ -51,6 +51,8 @@ def test_report_has_the_documented_structure(study):
     assert sens["worst"]["ratio"] == max(r["worst_ratio"] for r in sens["per_load"].values())
     assert json.loads((out / "ef_sensitivity" / "sensitivity.json").read_text()) == sens
     assert "## How sensitive the EF baseline is" in md and sens["worst"]["figure"] in md
+    assert sens["grid"]["grid"] == [44, 24] and len(sens["grid"]["figure_ratios"]) == 24  # 2x the elements
+    assert "44x24 elements per compartment" in md
 
 
 def test_the_ef_check_at_the_surrogate_states_is_what_its_files_say(study):

@@ -14,6 +14,11 @@ sensitive the baseline is").
 Why a constant offset: it is the simplest error a surrogate makes (a bias) and needs no model
 of its own; the response is measured, not linearised, because the maximum-error figures come
 from fast transients where the dynamics are far from linear.
+
+With ``refined_model`` (the same EF model on a finer grid) the baseline is also rerun with it
+and compared the same way: the EF model's own discretisation error at the study's grid, in the
+seed's figures. Where that misses a bound, the bound is finer than the reference the surrogate
+is measured against.
 """
 
 from __future__ import annotations
@@ -53,7 +58,18 @@ def offsets(fraction: float) -> dict:
     return out
 
 
-def baseline_sensitivity(ef_model, ef_result, run: dict, fraction: float = 0.1, loads=LOAD_NAMES) -> dict:
+def _rerun(model, ef_result, run: dict) -> dict:
+    from kneesim.dynamics.simulate import simulate
+
+    result = simulate(model, progress=False, **run)
+    ratios = figure_ratios(compare(ef_result, result))
+    worst = max(ratios, key=ratios.get)
+    return {"status": result.status, "figure_ratios": ratios, "worst_figure": worst,
+            "worst_ratio": float(ratios[worst]), "figures_met": sum(r < 1 for r in ratios.values())}
+
+
+def baseline_sensitivity(ef_model, ef_result, run: dict, fraction: float = 0.1, loads=LOAD_NAMES,
+                         refined_model=None, refined_grid=None) -> dict:
     """Rerun the EF baseline ``ef_result`` (its run: ``run``, keyword arguments of
     :func:`kneesim.dynamics.simulate.simulate`) once per load with that load offset by
     ``fraction`` x its seed RMSE bound, and compare each with the baseline (``loads``: which of
@@ -61,10 +77,10 @@ def baseline_sensitivity(ef_model, ef_result, run: dict, fraction: float = 0.1, 
 
     Returns {"fraction", "per_load": {name: {"offset" (N or N·mm), "status", "figure_ratios"
     {figure: error / seed bound}, "worst_figure", "worst_ratio"}}, "worst": {"load", "figure",
-    "ratio"}}: the largest share of any bound that one such offset used. A run that did not
-    finish has status "diverged" (its figures are then over the part it covered)."""
-    from kneesim.dynamics.simulate import simulate
-
+    "ratio"}}: the largest share of any bound that one such offset used; with ``refined_model``
+    also "grid": {"grid" (``refined_grid``, elements per compartment), "status",
+    "figure_ratios", "worst_figure", "worst_ratio", "figures_met"}. A run that did not finish
+    has status "diverged" (its figures are then over the part it covered)."""
     if not (0.0 < fraction < 1.0):
         raise ValueError(f"baseline_sensitivity: fraction must be in (0, 1), got {fraction!r}")
     unknown = sorted(set(loads) - set(LOAD_NAMES))
@@ -74,12 +90,12 @@ def baseline_sensitivity(ef_model, ef_result, run: dict, fraction: float = 0.1, 
     for name, offset in offsets(fraction).items():
         if name not in loads:
             continue
-        result = simulate(OffsetContact(ef_model, offset), progress=False, **run)
-        ratios = figure_ratios(compare(ef_result, result))
-        worst = max(ratios, key=ratios.get)
-        per_load[name] = {"offset": float(offset[LOAD_NAMES.index(name)]), "status": result.status,
-                          "figure_ratios": ratios, "worst_figure": worst, "worst_ratio": float(ratios[worst])}
+        per_load[name] = {"offset": float(offset[LOAD_NAMES.index(name)]),
+                          **_rerun(OffsetContact(ef_model, offset), ef_result, run)}
     load = max(per_load, key=lambda n: per_load[n]["worst_ratio"])
-    return {"fraction": float(fraction), "per_load": per_load,
-            "worst": {"load": load, "figure": per_load[load]["worst_figure"],
-                      "ratio": per_load[load]["worst_ratio"]}}
+    out = {"fraction": float(fraction), "per_load": per_load,
+           "worst": {"load": load, "figure": per_load[load]["worst_figure"], "ratio": per_load[load]["worst_ratio"]}}
+    if refined_model is not None:
+        out["grid"] = {"grid": None if refined_grid is None else [int(v) for v in refined_grid],
+                       **_rerun(refined_model, ef_result, run)}
+    return out

@@ -116,6 +116,14 @@ def _sensitivity_lines(report: dict) -> list[str]:
     for name, row in sens["per_load"].items():
         lines.append(f"| {name} | {row['offset']:g} {unit.get(name, 'N·mm')} | {row['status']} | "
                      f"{row['worst_figure']} | {row['worst_ratio']:.2f} |")
+    grid = sens.get("grid")
+    if grid:
+        size = "x".join(str(v) for v in grid["grid"]) if grid["grid"] else "a finer grid"
+        lines += ["", f"The EF model on a finer grid ({size} elements per compartment) against the baseline: "
+                      f"{grid['figures_met']} of {len(grid['figure_ratios'])} figures within the seed bounds, the worst "
+                      f"{grid['worst_ratio']:.2f} of its bound ({grid['worst_figure']}; status {grid['status']}). "
+                      "Where this misses a bound, the bound is finer than the EF model's own discretisation error "
+                      "at the study's grid: the reference the surrogate is measured against is not that exact."]
     return lines
 
 

@@ -43,6 +43,9 @@ class StudySettings:
     reported beside the plain one. sensitivity_fraction: rerun the EF baseline with each load
     offset by this fraction of its seed RMSE bound and report how much of each seed bound that
     alone uses (:mod:`kneesim.study.baseline_sensitivity`: six more EF cycles); None: skip.
+    sensitivity_grid_factor: with it, also rerun the baseline with the EF grid's elements per
+    compartment multiplied by about this factor (2: 63x35 -> 90x50) - the EF model's own
+    discretisation error in the seed's figures; None: not.
     """
 
     contact: ContactSpec = field(default_factory=ContactSpec)
@@ -53,6 +56,7 @@ class StudySettings:
     build: dict = field(default_factory=dict)
     fallback_tolerance: float | None = None
     sensitivity_fraction: float | None = 0.1
+    sensitivity_grid_factor: float | None = 2.0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -70,7 +74,7 @@ class StudySettings:
         parts["surrogate_build"] = parts["ef_simulation"] + ["build"]
         parts["surrogate_simulation"] = parts["surrogate_build"]
         parts["fallback_simulation"] = parts["surrogate_build"] + ["fallback_tolerance"]
-        parts["ef_sensitivity"] = parts["ef_simulation"] + ["sensitivity_fraction"]
+        parts["ef_sensitivity"] = parts["ef_simulation"] + ["sensitivity_fraction", "sensitivity_grid_factor"]
         blob = json.dumps({k: d[k] for k in parts[stage]}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -188,8 +192,8 @@ def reproduce(
     # 1b. how much of each seed bound a small load error alone uses on this implant
     sensitivity = None
     if settings.sensitivity_fraction is not None:
-        sensitivity = _sensitivity_stage(out_dir / "ef_sensitivity", settings.stage_key("ef_sensitivity"), ef_model,
-                                         ef_result, run, settings.sensitivity_fraction, progress, reused)
+        sensitivity = _sensitivity_stage(out_dir / "ef_sensitivity", settings, ef_model, ef_result, run, progress,
+                                         reused)
 
     # 2. surrogate build
     model_dir, key = out_dir / "surrogate_model", settings.stage_key("surrogate_build")
@@ -295,12 +299,21 @@ def reproduce(
     return report
 
 
-def _sensitivity_stage(stage_dir: Path, key: str, ef_model, ef_result, run: dict, fraction: float,
+def refined_grid(grid, factor: float) -> tuple[int, int]:
+    """Elements per compartment (AP, ML) with about ``factor`` x ``grid``'s count, the aspect kept."""
+    scale = float(factor) ** 0.5
+    return int(round(grid[0] * scale)), int(round(grid[1] * scale))
+
+
+def _sensitivity_stage(stage_dir: Path, settings: StudySettings, ef_model, ef_result, run: dict,
                        progress: bool, reused: list) -> dict:
     """:func:`kneesim.study.baseline_sensitivity.baseline_sensitivity` into
     ``stage_dir/sensitivity.json`` (deterministic: reused when its settings match)."""
+    from dataclasses import replace
+
     from kneesim.study.baseline_sensitivity import baseline_sensitivity
 
+    key, fraction = settings.stage_key("ef_sensitivity"), settings.sensitivity_fraction
     path = stage_dir / "sensitivity.json"
     if _stage_done(stage_dir, key) and path.exists():
         _log(f"EF baseline sensitivity: reusing {path}", progress)
@@ -308,7 +321,11 @@ def _sensitivity_stage(stage_dir: Path, key: str, ef_model, ef_result, run: dict
         return json.loads(path.read_text())
     _log(f"EF baseline sensitivity (six EF runs, each with one load offset by {fraction:g} of its seed RMSE bound)",
          progress)
-    result = baseline_sensitivity(ef_model, ef_result, run, fraction)
+    grid, refined = None, None
+    if settings.sensitivity_grid_factor is not None:
+        grid = refined_grid(settings.contact.grid, settings.sensitivity_grid_factor)
+        refined = build_contact_model(replace(settings.contact, grid=grid))
+    result = baseline_sensitivity(ef_model, ef_result, run, fraction, refined_model=refined, refined_grid=grid)
     stage_dir.mkdir(parents=True, exist_ok=True)
     (stage_dir / "stage.json").unlink(missing_ok=True)
     tmp = stage_dir / "sensitivity.json.tmp"
