@@ -70,6 +70,12 @@ def test_refined_grid_doubles_the_elements_keeping_the_aspect():
 
 
 def test_bad_fractions_and_loads_are_refused():
+    from kneesim.study.reproduce import StudySettings
+
+    with pytest.raises(ValueError, match="sensitivity_fraction"):
+        StudySettings(sensitivity_fraction=1.5)
+    with pytest.raises(ValueError, match="sensitivity_grid_factor"):
+        StudySettings(sensitivity_grid_factor=0.5)
     with pytest.raises(ValueError, match="fraction must be in"):
         baseline_sensitivity(MODEL, None, {}, 0.0)
     with pytest.raises(ValueError, match="loads must be some of"):

@@ -44,7 +44,7 @@ class StudySettings:
     offset by this fraction of its seed RMSE bound and report how much of each seed bound that
     alone uses (:mod:`kneesim.study.baseline_sensitivity`: six more EF cycles); None: skip.
     sensitivity_grid_factor: with it, also rerun the baseline with the EF grid's elements per
-    compartment multiplied by about this factor (2: 63x35 -> 90x50) - the EF model's own
+    compartment multiplied by about this factor (2: 63x35 -> 89x49) - the EF model's own
     discretisation error in the seed's figures; None: not.
     """
 
@@ -57,6 +57,14 @@ class StudySettings:
     fallback_tolerance: float | None = None
     sensitivity_fraction: float | None = 0.1
     sensitivity_grid_factor: float | None = 2.0
+
+    def __post_init__(self):
+        f = self.sensitivity_fraction
+        if f is not None and not (0.0 < f < 1.0):
+            raise ValueError(f"StudySettings.sensitivity_fraction must be in (0, 1) or None, got {f!r}")
+        g = self.sensitivity_grid_factor
+        if g is not None and not (np.isfinite(g) and g > 1.0):
+            raise ValueError(f"StudySettings.sensitivity_grid_factor must be > 1 or None, got {g!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -319,8 +327,8 @@ def _sensitivity_stage(stage_dir: Path, settings: StudySettings, ef_model, ef_re
         _log(f"EF baseline sensitivity: reusing {path}", progress)
         reused.append(stage_dir.name)
         return json.loads(path.read_text())
-    _log(f"EF baseline sensitivity (six EF runs, each with one load offset by {fraction:g} of its seed RMSE bound)",
-         progress)
+    _log(f"EF baseline sensitivity (six EF runs, each with one load offset by {fraction:g} of its seed RMSE bound"
+         f"{'' if settings.sensitivity_grid_factor is None else ', and one on a finer grid'})", progress)
     grid, refined = None, None
     if settings.sensitivity_grid_factor is not None:
         grid = refined_grid(settings.contact.grid, settings.sensitivity_grid_factor)

@@ -481,8 +481,10 @@ class Kriging:
         power = 1 if code == 1 else 2
         s = np.tensordot(theta ** (-power), dist_pow, axes=1)
         fac = _factorise(code, s, f, ys, nugget)
-        while fac is None and nugget < (_MAX_NUGGET if self.noise_bounds is None else self.noise_bounds[1]):
-            nugget = max(10.0 * nugget, 1e-12)
+        cap = _MAX_NUGGET if self.noise_bounds is None else self.noise_bounds[1]
+        while fac is None and nugget < cap:
+            # capped, so that the stored nugget_used is a valid nugget when the model is refactorised
+            nugget = min(max(10.0 * nugget, 1e-12), cap)
             fac = _factorise(code, s, f, ys, nugget)
         if fac is None:
             raise ValueError(
