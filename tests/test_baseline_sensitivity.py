@@ -61,6 +61,16 @@ def test_the_grid_check_of_the_same_model_is_exactly_the_baseline():
     assert "grid" not in baseline_sensitivity(MODEL, base, {}, 0.1, loads=("Fx",))
 
 
+def test_the_picture_has_a_row_per_rerun(runs, tmp_path):
+    import matplotlib.image
+
+    from kneesim.study.baseline_sensitivity import plot_sensitivity
+
+    path = plot_sensitivity(runs[0.1], tmp_path / "s.png")
+    height, width = matplotlib.image.imread(path).shape[:2]
+    assert width > height > 100  # two rows (Fx, Ty), 24 figure columns
+
+
 def test_refined_grid_doubles_the_elements_keeping_the_aspect():
     from kneesim.study.reproduce import refined_grid
 

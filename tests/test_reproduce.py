@@ -53,6 +53,7 @@ def test_report_has_the_documented_structure(study):
     assert "## How sensitive the EF baseline is" in md and sens["worst"]["figure"] in md
     assert sens["grid"]["grid"] == [44, 24] and len(sens["grid"]["figure_ratios"]) == 24  # 2x the elements
     assert "44x24 elements per compartment" in md
+    assert (out / "ef_sensitivity" / "sensitivity.png").stat().st_size > 0 and "ef_sensitivity/sensitivity.png" in md
 
 
 def test_the_ef_check_at_the_surrogate_states_is_what_its_files_say(study):

@@ -23,6 +23,8 @@ is measured against.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from kneesim.contact.base import ContactModel
@@ -99,3 +101,36 @@ def baseline_sensitivity(ef_model, ef_result, run: dict, fraction: float = 0.1, 
         out["grid"] = {"grid": None if refined_grid is None else [int(v) for v in refined_grid],
                        **_rerun(refined_model, ef_result, run)}
     return out
+
+
+def plot_sensitivity(sensitivity: dict, path) -> Path:
+    """``sensitivity`` (:func:`baseline_sensitivity`'s result) as a PNG at ``path``: one row per
+    rerun (each offset load, then the finer grid), one column per seed figure, the colour the
+    error / seed bound (capped at 3), cells at or over 1 outlined and labelled."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(f"{name} {row['offset']:g} {'N' if name.startswith('F') else 'N·mm'}", row["figure_ratios"])
+            for name, row in sensitivity["per_load"].items()]
+    if sensitivity.get("grid"):
+        g = sensitivity["grid"]
+        rows.append((f"EF grid {'x'.join(str(v) for v in g['grid']) if g['grid'] else 'finer'}", g["figure_ratios"]))
+    figures = list(rows[0][1])
+    values = np.array([[r[f] for f in figures] for _, r in rows])
+    fig, ax = plt.subplots(figsize=(14, 1.2 + 0.45 * len(rows)), constrained_layout=True)
+    image = ax.imshow(np.minimum(values, 3.0), cmap="Reds", vmin=0.0, vmax=3.0, aspect="auto")
+    for i, j in zip(*np.nonzero(values >= 1.0)):
+        ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, lw=1.5, color="black"))
+        ax.text(j, i, f"{values[i, j]:.1f}", ha="center", va="center", fontsize=7)
+    ax.set_xticks(range(len(figures)), [f.replace("mae:", "max ").replace("rmse:", "RMSE ") for f in figures],
+                  rotation=90, fontsize=8)
+    ax.set_yticks(range(len(rows)), [label for label, _ in rows], fontsize=8)
+    fig.colorbar(image, ax=ax, label="error / seed bound (1 uses the whole bound)")
+    ax.set_title("The EF baseline rerun with one small load offset (rows) or on a finer grid, against itself: "
+                 "how much of each seed bound that alone uses", fontsize=10)
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

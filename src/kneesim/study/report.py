@@ -112,6 +112,7 @@ def _sensitivity_lines(report: dict) -> list[str]:
              f"{worst['ratio']:.2f} of {worst['figure']} from {sens['per_load'][worst['load']]['offset']:g} "
              f"{unit.get(worst['load'], 'N·mm')} in {worst['load']}. A surrogate whose loads are off by that much "
              "at the wrong moment cannot do better than this, however accurate it is elsewhere.", "",
+             "![sensitivity of the EF baseline](ef_sensitivity/sensitivity.png)", "",
              "| offset load | offset | status | worst figure | error / bound |", "| --- | --- | --- | --- | --- |"]
     for name, row in sens["per_load"].items():
         lines.append(f"| {name} | {row['offset']:g} {unit.get(name, 'N·mm')} | {row['status']} | "

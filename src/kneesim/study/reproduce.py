@@ -319,7 +319,7 @@ def _sensitivity_stage(stage_dir: Path, settings: StudySettings, ef_model, ef_re
     ``stage_dir/sensitivity.json`` (deterministic: reused when its settings match)."""
     from dataclasses import replace
 
-    from kneesim.study.baseline_sensitivity import baseline_sensitivity
+    from kneesim.study.baseline_sensitivity import baseline_sensitivity, plot_sensitivity
 
     key, fraction = settings.stage_key("ef_sensitivity"), settings.sensitivity_fraction
     path = stage_dir / "sensitivity.json"
@@ -336,6 +336,7 @@ def _sensitivity_stage(stage_dir: Path, settings: StudySettings, ef_model, ef_re
     result = baseline_sensitivity(ef_model, ef_result, run, fraction, refined_model=refined, refined_grid=grid)
     stage_dir.mkdir(parents=True, exist_ok=True)
     (stage_dir / "stage.json").unlink(missing_ok=True)
+    plot_sensitivity(result, stage_dir / "sensitivity.png")
     tmp = stage_dir / "sensitivity.json.tmp"
     tmp.write_text(json.dumps(result, indent=2) + "\n")
     tmp.replace(path)
