@@ -107,8 +107,9 @@ def _sensitivity_lines(report: dict) -> list[str]:
     worst = sens["worst"]
     unit = {"Fx": "N", "Fy": "N", "Fz": "N"}
     lines = ["", "## How sensitive the EF baseline is", "",
-             f"The EF run rerun with one load offset by a constant {sens['fraction']:g} of its seed RMSE bound, "
-             "against the EF run itself (error / seed bound; 1 uses the whole bound). The largest: "
+             f"The EF baseline rerun with one load offset by a constant {sens['fraction']:g} x its seed RMSE bound, "
+             "compared with the baseline itself (error / seed bound; 1 uses the whole bound; mae = maximum "
+             "error). The largest: "
              f"{worst['ratio']:.2f} of {worst['figure']} from {sens['per_load'][worst['load']]['offset']:g} "
              f"{unit.get(worst['load'], 'N·mm')} in {worst['load']}. A surrogate whose loads are off by that much "
              "at the wrong moment cannot do better than this, however accurate it is elsewhere.", "",
