@@ -123,7 +123,8 @@ def plot_sensitivity(sensitivity: dict, path) -> Path:
     image = ax.imshow(np.minimum(values, 3.0), cmap="Reds", vmin=0.0, vmax=3.0, aspect="auto")
     for i, j in zip(*np.nonzero(values >= 1.0)):
         ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, lw=1.5, color="black"))
-        ax.text(j, i, f"{values[i, j]:.1f}", ha="center", va="center", fontsize=7)
+        ax.text(j, i, f"{values[i, j]:.1f}", ha="center", va="center", fontsize=7,
+                color="white" if values[i, j] > 2.0 else "black")  # readable on the dark cells
     ax.set_xticks(range(len(figures)), [f.replace("mae:", "max ").replace("rmse:", "RMSE ") for f in figures],
                   rotation=90, fontsize=8)
     ax.set_yticks(range(len(rows)), [label for label, _ in rows], fontsize=8)
