@@ -52,7 +52,7 @@ def test_report_has_the_documented_structure(study):
     assert json.loads((out / "ef_sensitivity" / "sensitivity.json").read_text()) == sens
     assert "## How sensitive the EF baseline is" in md and sens["worst"]["figure"] in md
     assert sens["grid"]["grid"] == [44, 24] and len(sens["grid"]["figure_ratios"]) == 24  # 2x the elements
-    assert "44x24 elements per compartment" in md
+    assert "44x24 elements per compartment" in md and "| EF on a finer grid, same column |" in md
     assert (out / "ef_sensitivity" / "sensitivity.png").stat().st_size > 0 and "ef_sensitivity/sensitivity.png" in md
 
 

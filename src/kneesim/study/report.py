@@ -145,19 +145,29 @@ def render_markdown(report: dict) -> str:
     ]
     for col in COMPARED:
         lines.append(f"| {col} | {_fmt(report['rmse'][col])} | {_fmt(report['mae'][col])} |")
+    # beside each figure, how far the EF model itself moves on a finer grid (same column), when measured
+    grid = (report.get("ef_sensitivity") or {}).get("grid")
     lines += ["", "## Against the study's figures", "",
-              "| figure | study | this run (worst column) | met |", "| --- | --- | --- | --- |"]
+              "| figure | study | this run (worst column) | met |" + (" EF on a finer grid, same column |" if grid else ""),
+              "| --- | --- | --- | --- |" + (" --- |" if grid else "")]
     for metric, label in (("rmse", "RMSE"), ("mae", "max error")):
         for kind, row in seed[metric].items():
+            extra = ""
+            if grid:
+                ratio = grid["figure_ratios"].get(f"{metric}:{row['worst_column']}")
+                extra = " - |" if ratio is None else f" {_fmt(ratio * row['seed_bound'])} |"
             lines.append(
                 f"| {label} {kind.replace('_', ' (')}) | < {row['seed_bound']:g} | "
-                f"{_fmt(row['this_run'])} ({row['worst_column']}) | {'yes' if row['meets'] else 'NO'} |"
+                f"{_fmt(row['this_run'])} ({row['worst_column']}) | {'yes' if row['meets'] else 'NO'} |" + extra
             )
     cpu = report["cpu_s"]
     lines += [
         f"| speed-up EF / surrogate simulation | {SEED_BOUNDS['speedup']:g}x (17 min vs 20 s) | "
-        f"{_speedup_text(report.get('speedup'))} | {'yes' if seed['speedup']['meets'] else 'NO'} |",
+        f"{_speedup_text(report.get('speedup'))} | {'yes' if seed['speedup']['meets'] else 'NO'} |" + (" - |" if grid else ""),
         "",
+        *(["The last column: the EF model on a finer grid against the EF baseline, in the same column (\"How "
+           "sensitive the EF baseline is\", below). Where it is larger than this run's error, the surrogate is "
+           "closer to the baseline than the EF model is to itself on a finer grid.", ""] if grid else []),
         "## CPU time (s)",
         "",
         "| stage | study (Matlab, 3 GHz Xeon) | this run |",
