@@ -19,8 +19,10 @@ def add_parser(subparsers) -> None:
             "Run the whole study of the seed: an EF dynamic simulation of one cycle (the baseline), "
             "the surrogate build (Hammersley sampling, static analyses, reasonable-design-space "
             "screening, Kriging with cross-validation), the surrogate dynamic simulation, and the "
-            "comparison, with an EF check at the surrogate run's own states and its error estimate. Writes "
-            "DIR/report.json, DIR/report.md, DIR/figure1.png, DIR/ef_check.csv and DIR/error_estimate.png. "
+            "comparison, with an EF check at the surrogate run's own states and its error estimate, and how "
+            "sensitive the EF baseline itself is (small load offsets, a finer grid). Writes "
+            "DIR/report.json, DIR/report.md, DIR/figure1.png, DIR/ef_check.csv, DIR/error_estimate.png and "
+            "DIR/ef_sensitivity/ (sensitivity.json, sensitivity.png). "
             "Re-running "
             "with the same settings reuses finished stages."
         ),
