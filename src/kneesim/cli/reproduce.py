@@ -48,8 +48,8 @@ def add_parser(subparsers) -> None:
                         "EF; the report says how many did (default: no fallback run)")
     p.add_argument("--sensitivity", type=float, default=0.1, metavar="FRACTION",
                    help="rerun the EF baseline with each load offset by FRACTION of its seed RMSE bound (0.1: "
-                        "0.3 N, 11 N·mm) and report how much of each seed bound that alone uses: six more EF "
-                        "cycles (default 0.1; 0: skip)")
+                        "0.3 N, 11 N·mm), and once on a finer EF grid, and report how much of each seed bound that "
+                        "alone uses: seven more EF cycles (default 0.1; 0: skip)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (e.g. tcp://host:8786)")
     p.add_argument("--quiet", action="store_true", help="no progress output")

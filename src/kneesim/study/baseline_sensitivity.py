@@ -50,6 +50,11 @@ class OffsetContact(ContactModel):
         return self.model.static_guess()
 
 
+def offset_label(name: str, value: float) -> str:
+    """``"Fz 0.3 N"``, ``"Ty 11 N·mm"``: an offset load with its value and unit."""
+    return f"{name} {value:g} {'N' if name.startswith('F') else 'N·mm'}"
+
+
 def offsets(fraction: float) -> dict:
     """{load name: offset (6,)} - one load at a time, ``fraction`` x its seed RMSE bound."""
     out = {}
@@ -112,7 +117,7 @@ def plot_sensitivity(sensitivity: dict, path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [(f"{name} {row['offset']:g} {'N' if name.startswith('F') else 'N·mm'}", row["figure_ratios"])
+    rows = [(offset_label(name, row["offset"]), row["figure_ratios"])
             for name, row in sensitivity["per_load"].items()]
     if sensitivity.get("grid"):
         g = sensitivity["grid"]

@@ -104,19 +104,20 @@ def _sensitivity_lines(report: dict) -> list[str]:
     sens = report.get("ef_sensitivity")
     if not sens:
         return []
+    from kneesim.study.baseline_sensitivity import offset_label
+
     worst = sens["worst"]
-    unit = {"Fx": "N", "Fy": "N", "Fz": "N"}
     lines = ["", "## How sensitive the EF baseline is", "",
              f"The EF baseline rerun with one load offset by a constant {sens['fraction']:g} x its seed RMSE bound, "
              "compared with the baseline itself (error / seed bound; 1 uses the whole bound; mae = maximum "
              "error). The largest: "
-             f"{worst['ratio']:.2f} of {worst['figure']} from {sens['per_load'][worst['load']]['offset']:g} "
-             f"{unit.get(worst['load'], 'N·mm')} in {worst['load']}. A surrogate whose loads are off by that much "
+             f"{worst['ratio']:.2f} of {worst['figure']} from "
+             f"{offset_label(worst['load'], sens['per_load'][worst['load']]['offset'])}. A surrogate whose loads are off by that much "
              "at the wrong moment cannot do better than this, however accurate it is elsewhere.", "",
              "![sensitivity of the EF baseline](ef_sensitivity/sensitivity.png)", "",
              "| offset load | offset | status | worst figure | error / bound |", "| --- | --- | --- | --- | --- |"]
     for name, row in sens["per_load"].items():
-        lines.append(f"| {name} | {row['offset']:g} {unit.get(name, 'N·mm')} | {row['status']} | "
+        lines.append(f"| {name} | {offset_label(name, row['offset']).split(' ', 1)[1]} | {row['status']} | "
                      f"{row['worst_figure']} | {row['worst_ratio']:.2f} |")
     grid = sens.get("grid")
     if grid:

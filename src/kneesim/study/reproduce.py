@@ -103,11 +103,16 @@ def _stage_done(stage_dir: Path, key: str) -> bool:
     return info.get("key") == key and info.get("status") == "done"
 
 
+def _write_json(path: Path, doc: dict) -> None:
+    """``doc`` to ``path`` whole or not at all (written beside it, then renamed)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp.replace(path)
+
+
 def _mark_done(stage_dir: Path, key: str, extra: dict) -> None:
     info = {"key": key, "status": "done", "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
-    tmp = stage_dir / "stage.json.tmp"
-    tmp.write_text(json.dumps(info, indent=2))
-    tmp.replace(stage_dir / "stage.json")
+    _write_json(stage_dir / "stage.json", info)
 
 
 def _simulation_stage(label: str, stage_dir: Path, key: str, contact_model, run: dict,
@@ -337,9 +342,7 @@ def _sensitivity_stage(stage_dir: Path, settings: StudySettings, ef_model, ef_re
     stage_dir.mkdir(parents=True, exist_ok=True)
     (stage_dir / "stage.json").unlink(missing_ok=True)
     plot_sensitivity(result, stage_dir / "sensitivity.png")
-    tmp = stage_dir / "sensitivity.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    tmp.replace(path)
+    _write_json(path, result)
     _mark_done(stage_dir, key, {"worst": result["worst"]})
     return result
 
