@@ -22,9 +22,11 @@ def dm_dir() -> Path:
 
 def numpy_pipeline_loads(model, poses):
     """The surrogate's six loads (m, 6) at ``poses`` (m, 6) by the numpy ``Kriging.predict`` of
-    its models, stage by stage: the independent oracle of the packed pipeline."""
+    its models, stage by stage: the independent oracle of the packed pipeline (either pipeline)."""
     w = model.reduced_poses(poses)
     fy, tx = model.forward["Fy"].predict(w), model.forward["Tx"].predict(w)
+    if model.pipeline == "direct":
+        return np.column_stack([model.forward[n].predict(w) for n in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")])
     z = np.column_stack([fy, tx, np.asarray(poses)[:, [0, 2, 4, 5]]])
     return np.column_stack([model.inverse["Fx"].predict(z), fy, model.inverse["Fz"].predict(z), tx,
                             model.inverse["Ty"].predict(z), model.inverse["Tz"].predict(z)])

@@ -124,7 +124,9 @@ def test_kernel_sharing_shares_one_kernel_per_stage_and_none_gives_per_output_fi
         data = pack_surrogate(m)
         assert [int(data[int(data[slot])]) for slot in (P_FORWARD, P_LOADS, P_REF)] == records
     kriging = {**model.forward, **model.inverse}
-    for group in SHARED_GROUPS:
+    used = [g for g in SHARED_GROUPS if report["chosen"][g[0]]["shared_with"] == list(g)]
+    assert used == list(SHARED_GROUPS[1:])  # the two-stage pipeline's three stages
+    for group in used:
         first = kriging[group[0]]
         for name in group:
             np.testing.assert_array_equal(kriging[name].theta_, first.theta_)
@@ -140,6 +142,65 @@ def test_kernel_sharing_shares_one_kernel_per_stage_and_none_gives_per_output_fi
     for m in (model, alone):
         got = np.array([m.loads(p) for p in poses])
         assert np.all(np.abs(got - loads).max(axis=0) < 0.02 * widths)
+
+
+def test_direct_pipeline_is_one_stage_of_six_loads_and_as_accurate(built, baseline, tmp_path):
+    import shutil
+
+    from conftest import numpy_pipeline_loads
+
+    from kneesim.surrogate.compiled import P_FORWARD, P_INVERSE_BOX, P_LOADS, P_REF, pack_surrogate
+    from kneesim.surrogate.kriging_packed import REC_K
+    from kneesim.surrogate.model import SurrogateContactModel, load_surrogate
+
+    out, model, report = built
+    shutil.copy(out / STORE_NAME, tmp_path / STORE_NAME)
+    settings = BuildSettings(**{**SMALL.to_dict(), "pipeline": "direct"})
+    direct, rep = build_surrogate(baseline, MODEL, tmp_path, settings, executor=SerialExecutor(), progress=False)
+    assert rep["n_resumed_from_store"] == rep["n_static_analyses"]  # a fit-only setting
+    assert direct.pipeline == "direct" and model.pipeline == "two-stage"
+    assert list(direct.forward) == ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"] and list(direct.inverse) == ["yt", "xr"]
+    six = ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"]
+    assert all(rep["chosen"][n]["shared_with"] == six for n in six)
+    data = pack_surrogate(direct)
+    assert int(data[P_LOADS]) == 0 and int(data[P_INVERSE_BOX]) == 0
+    first = int(data[int(data[P_FORWARD]) + 1])
+    assert int(data[int(data[P_FORWARD])]) == 1 and int(data[first + REC_K]) == 6  # one record, six outputs
+    assert int(data[int(data[P_REF])]) == 1
+    # the packed evaluation is the numpy one of its forward models at the reduced pose
+    rng = np.random.default_rng(3)
+    poses = direct.training["poses"][rng.choice(len(direct.training["poses"]), 30, replace=False)]
+    poses = poses + rng.normal(0.0, 0.02, poses.shape)
+    got = np.array([direct.loads(p) for p in poses])
+    raw = SurrogateContactModel(direct.forward, direct.inverse, reference_load=direct.reference_load,
+                                reference=direct.reference)  # no load-ratio box: the predictions as they are
+    diff = np.array([raw.loads(p) for p in poses]) - numpy_pipeline_loads(direct, poses)
+    assert np.all(np.abs(diff) <= 1e-8 * np.ptp(direct.training["loads"], axis=0))  # fast exp vs np.exp
+    # as accurate as the two-stage model at held-out static analyses (midpoints of training inputs)
+    inputs = model.training["inputs"]
+    pairs = rng.integers(0, len(inputs), size=(30, 2))
+    errs = {"two-stage": [], "direct": []}
+    for x in 0.5 * (inputs[pairs[:, 0]] + inputs[pairs[:, 1]]):
+        r = static_analysis(MODEL, x[:2], *x[2:])
+        for name, m in (("two-stage", model), ("direct", direct)):
+            errs[name].append(m.loads(r.pose) - MODEL.loads(r.pose))
+    rms = {k: np.sqrt(np.mean(np.square(v), axis=0)) for k, v in errs.items()}
+    widths = np.ptp(model.training["loads"], axis=0)
+    assert np.all(rms["direct"] < 0.01 * widths), rms["direct"] / widths
+    # error estimates for all six loads from the forward models; the file round trip is exact
+    sd = direct.load_sd(poses[:5])
+    assert sd.shape == (5, 6) and np.all(np.isfinite(sd)) and np.all(sd > 0)
+    back = load_surrogate(tmp_path)
+    assert back.pipeline == "direct"
+    np.testing.assert_array_equal(np.array([back.loads(p) for p in poses]), got)
+    np.testing.assert_array_equal(back.load_sd(poses[:5]), sd)
+    assert json.loads((tmp_path / "model.json").read_text())["pipeline"] == "direct"
+
+
+def test_seed_method_keeps_the_two_stage_pipeline():
+    assert BuildSettings.for_method("seed", pipeline="direct").pipeline == "two-stage"
+    with pytest.raises(ValueError, match="pipeline"):
+        BuildSettings(pipeline="one-stage")
 
 
 def test_held_out_static_analyses_agree_with_surrogate(built):

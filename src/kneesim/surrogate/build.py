@@ -68,13 +68,17 @@ MAX_TRAINING_POINTS = 10_000
 # BuildSettings fields that change neither which static analyses run nor their start points.
 _NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
                        "fit_initial_forward", "refine", "kernel_sharing", "max_fit_points", "reference_tolerance",
-                       "noise_bounds")
+                       "noise_bounds", "pipeline")
 METHODS = ("refined", "seed")
 TUBE_STORE = "tube_store.jsonl"
 KERNEL_SHARING = ("none", "stage")
 # With kernel_sharing="stage", the outputs of one stage of the load pipeline that share one
 # kernel (kriging.fit_shared): one kernel vector per stage and call instead of one per output.
-SHARED_GROUPS = (("Fy", "Tx"), ("Fx", "Fz", "Ty", "Tz"), ("yt", "xr"))
+# The direct pipeline's six forward models are one group (first: groups are taken in this order
+# and never overlap).
+SHARED_GROUPS = (("Fy", "Tx", "Fx", "Fz", "Ty", "Tz"), ("Fy", "Tx"), ("Fx", "Fz", "Ty", "Tz"), ("yt", "xr"))
+PIPELINES = ("two-stage", "direct")
+INVERSE_OF_DIRECT = ("yt", "xr")  # the direct pipeline's inverse models: the reference-load pose, static starts
 
 
 @dataclass(frozen=True)
@@ -116,6 +120,10 @@ class BuildSettings:
     each with its own trend (chosen per output among ``trends`` by LOO), variance and weights;
     (trend, correlation) of the shared fit chosen by the smallest product of the outputs' LOO
     RMSEs. One kernel vector then serves a stage: 3 per load evaluation instead of 8.
+    pipeline: "two-stage" (the study's: Fy, Tx of the pose, then Fx, Fz, Ty, Tz of (Fy, Tx,
+    xt, zt, yr, zr)) or "direct": forward models of all six loads of the (reduced) pose, one
+    Kriging stage per load evaluation instead of two (the inverse models then are only yt, xr;
+    docs/surrogate.md, "Pipelines").
     max_fit_points: at most this many accepted points enter the final fits - those of lowest
     Hammersley index, a space-filling prefix of the nested design - because a fit costs O(n^3)
     (a flat-on-flat design kept 1870 of 5000 candidates, and its CV fits ran past 10 minutes
@@ -145,6 +153,7 @@ class BuildSettings:
     max_fit_points: int | None = 1200
     reference_tolerance: float | None = 1e-4
     kernel_sharing: str = "stage"
+    pipeline: str = "two-stage"
     chunk_size: int = 4
     workers: int | None = None
 
@@ -181,6 +190,8 @@ class BuildSettings:
         bad = [t for t in self.trends if t not in (0, 1, 2, 3)]
         if bad or not self.trends:
             raise ValueError(f"BuildSettings.trends must be a non-empty subset of 0..3, got {self.trends}")
+        if self.pipeline not in PIPELINES:
+            raise ValueError(f"BuildSettings.pipeline must be one of {PIPELINES}, got {self.pipeline!r}")
         if self.kernel_sharing not in KERNEL_SHARING:
             raise ValueError(f"BuildSettings.kernel_sharing must be one of {KERNEL_SHARING}, got {self.kernel_sharing!r}")
         bad = [c for c in self.correlations + (self.initial_correlation,) if c not in ALL_CORRELATIONS]
@@ -204,6 +215,7 @@ class BuildSettings:
             fields_["refine"] = {**RefineSettings().to_dict(), **(fields_.get("refine") or {}), "rounds": 0}
             fields_.setdefault("max_fit_points", None)
             fields_.setdefault("noise_bounds", None)  # the study's Kriging interpolates
+            fields_["pipeline"] = "two-stage"  # the study's evaluation
         return cls(**fields_)
 
     @classmethod
@@ -272,7 +284,10 @@ def _fit_shared_outputs(jobs: dict, pairs, trends, executor, kw: dict, progress:
 
     from kneesim.surrogate.kriging import Kriging
 
-    groups = [g for g in SHARED_GROUPS if all(n in jobs for n in g)]
+    groups: list = []
+    for g in SHARED_GROUPS:  # the first group that fits takes its outputs
+        if all(n in jobs for n in g) and not any(n in h for h in groups for n in g):
+            groups.append(g)
     alone = {n: job for n, job in jobs.items() if not any(n in g for g in groups)}
     models, tables, chosen = _fit_outputs(alone, pairs, executor, kw, progress, desc) if alone else ({}, {}, {})
     futs = {}
@@ -357,20 +372,27 @@ def _stiff_continuation(X: np.ndarray, y: np.ndarray, column: int) -> tuple:
     return tuple(out)
 
 
-def _forward_jobs(poses: np.ndarray, loads: np.ndarray, space: DesignSpace) -> dict:
-    """Fit jobs of the forward models Fy, Tx of the (reduced) pose: boxed as
-    :func:`_input_box`, continued as :func:`_stiff_continuation` (stiff input: yt, xr)."""
+def _forward_jobs(poses: np.ndarray, loads: np.ndarray, space: DesignSpace, direct: bool = False) -> dict:
+    """Fit jobs of the forward models Fy, Tx of the (reduced) pose (``direct``: and Fx, Fz, Ty,
+    Tz): boxed as :func:`_input_box`; Fy, Tx continued as :func:`_stiff_continuation` (stiff
+    input: yt, xr), the others linearly (as the inverse models: the load-ratio box bounds them
+    by Fy outside the data)."""
     bounds = _input_box(poses, space, FORWARD_COLUMNS)
-    return {name: (poses, loads[:, col],
+    jobs = {name: (poses, loads[:, col],
                    {"bounds": bounds, "continuation": _stiff_continuation(poses, loads[:, col], stiff)})
             for name, col, stiff in (("Fy", 1, 1), ("Tx", 3, 3))}
+    if direct:
+        jobs.update({name: (poses, loads[:, col], {"bounds": bounds})
+                     for name, col in (("Fx", 0), ("Fz", 2), ("Ty", 4), ("Tz", 5))})
+    return jobs
 
 
-def _inverse_jobs(tr: dict, space: DesignSpace) -> dict:
-    """Fit jobs of the inverse models (OUTPUT_NAMES of the sample inputs), boxed as
-    :func:`_input_box`; ``tr``: :func:`_training`."""
+def _inverse_jobs(tr: dict, space: DesignSpace, names=OUTPUT_NAMES) -> dict:
+    """Fit jobs of the inverse models ``names`` (of OUTPUT_NAMES: functions of the sample
+    inputs), boxed as :func:`_input_box`; ``tr``: :func:`_training`."""
     options = {"bounds": _input_box(tr["inputs"], space, SAMPLE_NAMES)}
-    return {name: (tr["inputs"], tr["outputs"][:, j], options) for j, name in enumerate(OUTPUT_NAMES)}
+    return {name: (tr["inputs"], tr["outputs"][:, j], options) for j, name in enumerate(OUTPUT_NAMES)
+            if name in names}
 
 
 def _fit_outputs(jobs: dict, pairs, executor, kw: dict, progress: bool, desc: str):
@@ -521,7 +543,8 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
             return _fit_shared_outputs(jobs, pairs, settings.trends, executor, kw, progress, desc)
     else:
         final_fit = _fit_outputs
-    jobs = _inverse_jobs(tr, space)
+    direct = settings.pipeline == "direct"
+    jobs = _inverse_jobs(tr, space, INVERSE_OF_DIRECT if direct else OUTPUT_NAMES)
     kw = {**kw, "noise_bounds": settings.noise_bounds}  # the final models (the initial ones are the study's)
     models, cv_table, chosen = final_fit(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
     reference, ref_models = None, None
@@ -529,7 +552,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         reference = (float(np.mean(space.ranges["Fy"])), float(np.mean(space.ranges["Tx"])))
         ref_models = reference_models(models, settings.reference_tolerance)
     reduced = reduce_poses(tr["poses"], ref_models or models, reference)
-    jobs = _forward_jobs(reduced, tr["loads"], space)
+    jobs = _forward_jobs(reduced, tr["loads"], space, direct)
     fwd, fwd_table, fwd_chosen = final_fit(jobs, pairs, executor, kw, progress, "Kriging fits (final forward, CV)")
     models.update(fwd)
     cv_table = {**fwd_table, **cv_table}
@@ -545,9 +568,9 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     }
     training = {k: tr[k] for k in ("indices", "inputs", "poses", "loads")}
     ratios = None if settings.load_ratio_pad is None else load_ratio_box(tr["loads"], settings.load_ratio_pad)
-    model = SurrogateContactModel({n: models[n] for n in ("Fy", "Tx")},
-                                  {n: models[n] for n in OUTPUT_NAMES}, meta, training, reference_load=reference,
-                                  load_ratio_box=ratios, reference=ref_models)
+    model = SurrogateContactModel({n: fwd[n] for n in jobs},
+                                  {n: models[n] for n in OUTPUT_NAMES if n not in fwd}, meta, training,
+                                  reference_load=reference, load_ratio_box=ratios, reference=ref_models)
     refinement = {"stop": "not run: no baseline runs given to simulate", "rounds": []}
     if runs and settings.refine.rounds > 0:
         from kneesim.surrogate.executors import resolve_model

@@ -2,7 +2,9 @@
 float64 array, and the compiled (numba) evaluation of its six loads from that array alone.
 
 This is the one implementation of the pipeline (reduced pose -> forward models Fy, Tx ->
-lift-off -> load-ratio clip -> inverse models Fx, Fz, Ty, Tz -> box check):
+lift-off -> load-ratio clip -> inverse models Fx, Fz, Ty, Tz -> box check; or, for a model of
+the *direct* pipeline, reduced pose -> forward models of all six loads -> lift-off -> clip ->
+box check):
 ``SurrogateContactModel.loads`` calls :func:`surrogate_loads_packed` on its own packed array,
 and the compiled simulator calls it from its right-hand side (``compiled_contact()``). The
 numpy ``Kriging.predict`` of the models is its independent reference in the tests.
@@ -17,14 +19,17 @@ slots by name, ``data[P_...]``):
 
 ======================  ===================================================================
 ``P_MAGIC``             ``PACK_MAGIC`` (7040627.0, "kns"), checked on every call
-``P_VERSION``           ``PACK_VERSION`` (4.0)
+``P_VERSION``           ``PACK_VERSION`` (5.0)
 ``P_SCRATCH``           ``s0``: offset of the scratch area (= payload length)
 ``P_SCRATCH_LEN``       scratch length (S_PREDICT + the largest ``record_scratch_size``)
 ``P_LEN``               total length ``len(data)``
 ``P_FORWARD_BOX``       offset of the forward box: lower (6), upper (6) [xt, yt, zt mm, xr, yr, zr deg]
 ``P_INVERSE_BOX``       offset of the inverse box: lower (6), upper (6) [Fy N, Tx N·mm, xt, zt mm, yr, zr deg]
-``P_FORWARD``           offset of the stage block of the forward models Fy, Tx (functions of the pose)
-``P_LOADS``             offset of the stage block of Fx, Fz, Ty, Tz (functions of the inverse inputs)
+                        (0 for the direct pipeline: no load is a function of those inputs)
+``P_FORWARD``           offset of the stage block of the forward models Fy, Tx (functions of the
+                        pose), or, direct pipeline, of Fy, Tx, Fx, Fz, Ty, Tz (:data:`DIRECT_OUTPUTS`)
+``P_LOADS``             offset of the stage block of Fx, Fz, Ty, Tz (functions of the inverse
+                        inputs); 0 for the direct pipeline
 ``P_REF_LOAD``          offset of the reference load (Fy_ref N, Tx_ref N·mm), 0 if the model has none
 ``P_REF``               offset of the stage block of yt, xr (inverse models giving the
                         reference-load pose; 0 if no reference load)
@@ -59,15 +64,16 @@ from kneesim.geometry.pose import validate_pose
 from kneesim.surrogate.kriging_packed import (REC_K, REC_LEN, local_variance_record, pack_kriging_group,
                                               predict_record_into, record_scratch_size, shares_kernel)
 
-__all__ = ["PACK_MAGIC", "PACK_VERSION", "PackedSurrogate", "pack_surrogate", "reduced_pose_packed",
+__all__ = ["DIRECT_OUTPUTS", "PACK_MAGIC", "PACK_VERSION", "PackedSurrogate", "pack_surrogate", "reduced_pose_packed",
            "surrogate_load_variance_packed", "surrogate_loads_packed"]
 
 FORWARD_OUTPUTS = ("Fy", "Tx")  # functions of the pose (xt, yt, zt, xr, yr, zr)
 LOAD_OUTPUTS = ("Fx", "Fz", "Ty", "Tz")  # functions of SAMPLE_NAMES, used by loads()
+DIRECT_OUTPUTS = FORWARD_OUTPUTS + LOAD_OUTPUTS  # the direct pipeline: all six of the pose
 REFERENCE_OUTPUTS = ("yt", "xr")  # give the reference-load pose
 
 PACK_MAGIC = 7040627.0  # 0x6B6E73, "kns"
-PACK_VERSION = 4.0  # 4: stage blocks of (group) records; 3: one record per model
+PACK_VERSION = 5.0  # 5: P_LOADS 0 for the direct pipeline; 4: stage blocks of (group) records
 (P_MAGIC, P_VERSION, P_SCRATCH, P_SCRATCH_LEN, P_LEN, P_FORWARD_BOX, P_INVERSE_BOX, P_FORWARD, P_LOADS,
  P_REF_LOAD, P_REF, P_RATIO_BOX) = range(12)
 _HEADER = 12
@@ -92,9 +98,14 @@ def pack_surrogate(model) -> np.ndarray:
     """The flat, C-contiguous float64 array (layout in the module docstring) that
     :func:`surrogate_loads_packed` evaluates; a new array, independent of ``model`` (a
     :class:`kneesim.surrogate.model.SurrogateContactModel`: its ``forward``, ``inverse``,
-    ``reference``, ``forward_box``, ``inverse_box``, ``reference_load`` and ``load_ratio_box``)."""
-    stages = [(P_FORWARD, FORWARD_OUTPUTS, [model.forward[n] for n in FORWARD_OUTPUTS]),
-              (P_LOADS, LOAD_OUTPUTS, [model.inverse[n] for n in LOAD_OUTPUTS])]
+    ``pipeline``, ``reference``, ``forward_box``, ``inverse_box``, ``reference_load`` and
+    ``load_ratio_box``)."""
+    direct = model.pipeline == "direct"
+    if direct:
+        stages = [(P_FORWARD, DIRECT_OUTPUTS, [model.forward[n] for n in DIRECT_OUTPUTS])]
+    else:
+        stages = [(P_FORWARD, FORWARD_OUTPUTS, [model.forward[n] for n in FORWARD_OUTPUTS]),
+                  (P_LOADS, LOAD_OUTPUTS, [model.inverse[n] for n in LOAD_OUTPUTS])]
     if model.reference_load is not None:
         stages.append((P_REF, REFERENCE_OUTPUTS, [model.reference[n] for n in REFERENCE_OUTPUTS]))
     for _, names, models in stages:
@@ -102,7 +113,9 @@ def pack_surrogate(model) -> np.ndarray:
             if m.lower_.shape != (_D,):
                 raise ValueError(f"pack_surrogate: model {name!r} has {m.lower_.shape[0]} inputs, expected {_D}")
     blocks: list = []  # (header slot or None, array)
-    for slot, lo_hi in ((P_FORWARD_BOX, model.forward_box), (P_INVERSE_BOX, model.inverse_box)):
+    boxes = ((P_FORWARD_BOX, model.forward_box),) if direct else \
+        ((P_FORWARD_BOX, model.forward_box), (P_INVERSE_BOX, model.inverse_box))
+    for slot, lo_hi in boxes:
         blocks.append((slot, np.concatenate([np.asarray(b, dtype=float) for b in lo_hi])))
     if model.reference_load is not None:
         blocks.append((P_REF_LOAD, np.asarray(model.reference_load, dtype=float)))
@@ -206,12 +219,14 @@ def reduced_pose_packed(pose, data, out):
 def surrogate_loads_packed(pose, data, out):
     """Fill out (6,) with the surrogate loads [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at pose (6,)
     [xt, yt, zt mm, xr, yr, zr deg] (module docstring): Fy, Tx from the (reduced) pose, then
-    Fx, Fz, Ty, Tz from z = (Fy, Tx, xt, zt, yr, zr); with a load-ratio box, zeros where
-    Fy <= 0 (lifted off) and the loads per unit Fy clipped to the box.
+    Fx, Fz, Ty, Tz from z = (Fy, Tx, xt, zt, yr, zr) (direct pipeline: all six from the
+    reduced pose at once); with a load-ratio box, zeros where Fy <= 0 (lifted off) and the loads
+    per unit Fy clipped to the box.
 
     data: ``pack_surrogate(model)`` or a ``numba.carray`` view of it (its scratch area is
     written). Returns True if the (reduced) pose is inside the forward box and z inside the inverse box
-    (False also for a NaN pose or a lift-off); out is filled either way. If data is not a
+    (direct pipeline: the forward box alone; False also for a NaN pose or a lift-off); out is
+    filled either way. If data is not a
     packed surrogate (magic/version mismatch), out is all NaN and False is returned. No
     allocation.
     """
@@ -231,15 +246,23 @@ def surrogate_loads_packed(pose, data, out):
             return False
         tx = _within_ratio(tx, fy, data[rb + 3], data[rb + BOX_UPPER + 3])
     z[0], z[1], z[2], z[3], z[4], z[5] = fy, tx, pose[0], pose[2], pose[4], pose[5]
-    _eval_stage(z, data, P_LOADS, scratch, stage_out)
-    out[0], out[1], out[2] = stage_out[0], fy, stage_out[1]
-    out[3], out[4], out[5] = tx, stage_out[2], stage_out[3]
+    two_stage = int(data[P_LOADS]) > 0
+    if two_stage:
+        _eval_stage(z, data, P_LOADS, scratch, stage_out)
+        out[0], out[2], out[4], out[5] = stage_out[0], stage_out[1], stage_out[2], stage_out[3]
+    else:  # direct: the forward stage gave Fy, Tx, Fx, Fz, Ty, Tz
+        out[0], out[2], out[4], out[5] = stage_out[2], stage_out[3], stage_out[4], stage_out[5]
+    out[1], out[3] = fy, tx
     if rb > 0:
         for j in (0, 2, 4, 5):
             out[j] = _within_ratio(out[j], fy, data[rb + j], data[rb + BOX_UPPER + j])
     fwd = int(data[P_FORWARD_BOX])
+    if not _inside(w, data[fwd : fwd + 12]):
+        return False
+    if not two_stage:
+        return True
     inv = int(data[P_INVERSE_BOX])
-    return _inside(w, data[fwd : fwd + 12]) and _inside(z, data[inv : inv + 12])
+    return _inside(z, data[inv : inv + 12])
 
 
 @njit(cache=True)
@@ -262,15 +285,18 @@ def surrogate_load_variance_packed(pose, data, m, out, var):
     """:func:`surrogate_loads_packed` (its loads into out (6,), its return value returned) and
     the local simple-Kriging variance factor of each load's model (-), into var (6,) in load
     order [Fx, Fy, Fz, Tx, Ty, Tz]: Fy, Tx at the forward models' input, the others at
-    z = (Fy, Tx, xt, zt, yr, zr), each conditioned on its m most correlated training points
+    z = (Fy, Tx, xt, zt, yr, zr) (direct pipeline: all at the forward input), each conditioned on its m most correlated training points
     (:func:`~kneesim.surrogate.kriging_packed.local_variance_record`). Allocates (not for a
     cfunc): the fast error estimate of ``SurrogateContactModel.loads_with_sd``."""
     inside = surrogate_loads_packed(pose, data, out)
     z, w, stage_out, _ = _scratch(data)
     _stage_variance(w, data, P_FORWARD, m, stage_out)
     var[1], var[3] = stage_out[0], stage_out[1]
-    _stage_variance(z, data, P_LOADS, m, stage_out)
-    var[0], var[2], var[4], var[5] = stage_out[0], stage_out[1], stage_out[2], stage_out[3]
+    if int(data[P_LOADS]) > 0:
+        _stage_variance(z, data, P_LOADS, m, stage_out)
+        var[0], var[2], var[4], var[5] = stage_out[0], stage_out[1], stage_out[2], stage_out[3]
+    else:
+        var[0], var[2], var[4], var[5] = stage_out[2], stage_out[3], stage_out[4], stage_out[5]
     return inside
 
 

@@ -3,7 +3,11 @@
 ``SurrogateContactModel.loads(pose)`` follows the study: first ``Fy`` and ``Tx`` from the six pose
 parameters ``(xt, yt, zt, xr, yr, zr)``, then ``Fx, Fz, Ty, Tz`` from the sample inputs
 ``(Fy, Tx, xt, zt, yr, zr)`` - the same column order the inverse models were trained with
-(:data:`kneesim.surrogate.static.SAMPLE_NAMES`). It is evaluated by the one implementation of
+(:data:`kneesim.surrogate.static.SAMPLE_NAMES`). That is the *two-stage* pipeline. A model of the
+*direct* pipeline (``pipeline``, :class:`kneesim.surrogate.build.BuildSettings`) instead has
+forward models of all six loads, functions of the same (reduced) pose, sharing one kernel: one
+Kriging stage per call instead of two (docs/surrogate.md, "Pipelines"); its inverse models are
+only ``yt`` and ``xr`` (the reference-load pose, static starts). It is evaluated by the one implementation of
 that pipeline, :func:`kneesim.surrogate.compiled.surrogate_loads_packed`, on the model's own
 packed array - the same call the compiled simulator makes.
 
@@ -69,6 +73,7 @@ import numpy as np
 from kneesim.contact.base import ContactModel
 from kneesim.geometry.pose import validate_pose
 from kneesim.surrogate.compiled import (
+    DIRECT_OUTPUTS,
     FORWARD_OUTPUTS,
     LOAD_OUTPUTS,
     REFERENCE_OUTPUTS,
@@ -83,8 +88,10 @@ FORMAT = "kneesim.surrogate"
 # 2: "reference_load"; 3: "load_ratio_box"; 4: "checksums" over every key, every setting stored;
 # 5: the reference-stage models ("yt_ref", "xr_ref", role "reference") stored apart from the
 # inverse ones, and each model's "support" (older files are refused: what they lack would have
-# to be defaulted); 6: each model's "noise_bounds" (Kriging format 3: a nugget estimated as noise)
-FORMAT_VERSION = 6
+# to be defaulted); 6: each model's "noise_bounds" (Kriging format 3: a nugget estimated as noise);
+# 7: "pipeline" ("two-stage" or "direct": forward models of all six loads)
+FORMAT_VERSION = 7
+PIPELINES = ("two-stage", "direct")
 INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
 POSE_INPUTS = ("xt", "yt", "zt", "xr", "yr", "zr")
 LOAD_NAMES_6 = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")  # the columns of loads()
@@ -108,9 +115,11 @@ class SurrogateContactModel(ContactModel):
     """Kriging surrogate of a contact model (a :class:`kneesim.contact.base.ContactModel` offering
     ``compiled_contact`` and ``static_guess``).
 
-    forward: {"Fy", "Tx"} -> fitted Kriging of the pose (6,) [xt, yt, zt mm, xr, yr, zr deg].
-    inverse: {"Fx", "Fz", "Ty", "Tz"} (required) and optionally {"yt", "xr"} -> fitted Kriging of
-    the sample inputs (6,) [Fy N, Tx N·mm, xt mm, zt mm, yr deg, zr deg].
+    forward: {"Fy", "Tx"} -> fitted Kriging of the pose (6,) [xt, yt, zt mm, xr, yr, zr deg];
+    with {"Fx", "Fz", "Ty", "Tz"} too, the model is of the direct pipeline (:attr:`pipeline`).
+    inverse: {"Fx", "Fz", "Ty", "Tz"} (required for the two-stage pipeline, absent for the
+    direct one) and optionally {"yt", "xr"} -> fitted Kriging of the sample inputs (6,)
+    [Fy N, Tx N·mm, xt mm, zt mm, yr deg, zr deg].
     meta: JSON-able build record (settings, design space, contact spec, CV table, chosen).
     training: {"indices" (n,), "inputs" (n, 6), "poses" (n, 6), "loads" (n, 6)} arrays.
     reference_load: ``(Fy_ref N, Tx_ref N·mm)``: the forward models take
@@ -131,14 +140,23 @@ class SurrogateContactModel(ContactModel):
 
     def __init__(self, forward: dict, inverse: dict, meta: dict | None = None, training: dict | None = None,
                  reference_load=None, load_ratio_box=None, reference: dict | None = None):
-        missing = [n for n in FORWARD_OUTPUTS if n not in forward] + [n for n in LOAD_OUTPUTS if n not in inverse]
+        direct = [n for n in LOAD_OUTPUTS if n in forward]
+        if direct and len(direct) < len(LOAD_OUTPUTS):
+            raise ValueError(f"SurrogateContactModel: forward models of {direct} but not of all of {list(LOAD_OUTPUTS)} "
+                             "(the direct pipeline has forward models of all six loads)")
+        stray = [n for n in LOAD_OUTPUTS if n in inverse] if direct else []
+        if stray:
+            raise ValueError(f"SurrogateContactModel: {stray} given as both forward and inverse models")
+        self.pipeline = "direct" if direct else "two-stage"
+        outputs = DIRECT_OUTPUTS if direct else FORWARD_OUTPUTS
+        missing = [n for n in outputs if n not in forward] + [n for n in LOAD_OUTPUTS if n not in inverse and not direct]
         if reference_load is not None:
             missing += [n for n in REFERENCE_OUTPUTS if n not in (inverse if reference is None else reference)]
         elif reference is not None:
             raise ValueError("SurrogateContactModel: reference models given without a reference_load")
         if missing:
             raise ValueError(f"SurrogateContactModel: missing Kriging model(s) for {missing}")
-        self.forward = {n: forward[n] for n in FORWARD_OUTPUTS}
+        self.forward = {n: forward[n] for n in outputs}
         self.inverse = {n: inverse[n] for n in INVERSE_OUTPUTS if n in inverse}
         self.reference = None
         if reference_load is not None:
@@ -165,8 +183,11 @@ class SurrogateContactModel(ContactModel):
         # Training boxes (input units): the models' own scaling boxes.
         self.forward_box = (np.max([m.lower_ for m in self.forward.values()], axis=0),
                             np.min([m.upper_ for m in self.forward.values()], axis=0))
-        inv = [self.inverse[n] for n in LOAD_OUTPUTS]
-        self.inverse_box = (np.max([m.lower_ for m in inv], axis=0), np.min([m.upper_ for m in inv], axis=0))
+        # the box of the inputs the inverse models were fitted on (direct pipeline: those of yt,
+        # xr; None if it has none): the two-stage pipeline's second stage checks it
+        inv = list(self.inverse.values()) if direct else [self.inverse[n] for n in LOAD_OUTPUTS]
+        self.inverse_box = (np.max([m.lower_ for m in inv], axis=0), np.min([m.upper_ for m in inv], axis=0)) \
+            if inv else None
         self._packed = pack_surrogate(self)  # what loads() and the compiled simulator evaluate
         self._process_sd = np.sqrt([(self.forward.get(n) or self.inverse[n]).sigma2_ for n in LOAD_NAMES_6])
         self.query_count = 0
@@ -220,7 +241,7 @@ class SurrogateContactModel(ContactModel):
         ``poses`` (m, 6) [mm, deg]: from each load's Kriging standard deviation
         (:meth:`kneesim.surrogate.kriging.Kriging.predict_sd`) - Fy, Tx from the forward models
         at the reduced pose, Fx, Fz, Ty, Tz from the inverse models at (Fy, Tx, xt, zt, yr, zr)
-        with the predicted Fy, Tx - through the model's calibrated error model
+        with the predicted Fy, Tx (direct pipeline: all six from the forward models) - through the model's calibrated error model
         (:meth:`calibrated_sd`: sqrt(noise^2 + (sd_scale x sd)^2), fitted to EF checks at its own
         trajectory when it was refined; see :attr:`sd_calibration`). ``loads``: the loads at
         ``poses`` if already known (m, 6), else computed. ``calibrated=False``: the raw Kriging
@@ -232,8 +253,10 @@ class SurrogateContactModel(ContactModel):
         Z = np.column_stack([L[:, 1], L[:, 3], P[:, 0], P[:, 2], P[:, 4], P[:, 5]])
         sd = np.empty((len(P), 6))
         for col, name in enumerate(LOAD_NAMES_6):
-            kriging = self.forward[name] if name in FORWARD_OUTPUTS else self.inverse[name]
-            sd[:, col] = kriging.predict_sd(W if name in FORWARD_OUTPUTS else Z)
+            if name in self.forward:
+                sd[:, col] = self.forward[name].predict_sd(W)
+            else:
+                sd[:, col] = self.inverse[name].predict_sd(Z)
         return self.calibrated_sd(sd, include_noise=include_noise) if calibrated else sd
 
     def calibrated_sd(self, sd_raw, include_noise: bool = True, fast: bool = False) -> np.ndarray:
@@ -437,6 +460,7 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
         **meta,
         # read by static_guess(): always stored, null when unknown
         "baseline_equilibrium_machine_q": None if q is None else [float(v) for v in q],
+        "pipeline": model.pipeline,
         "reference_load": None if model.reference_load is None else list(model.reference_load),
         "load_ratio_box": None if model.load_ratio_box is None else [b.tolist() for b in model.load_ratio_box],
         "models": models,
@@ -452,7 +476,7 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
 
 # ------------------------------------------------------------------ reading, strictly
 # Keys of model.json that are not build metadata (``meta``).
-_RESERVED = ("format", "format_version", "kneesim_version", "reference_load", "load_ratio_box", "models",
+_RESERVED = ("format", "format_version", "kneesim_version", "pipeline", "reference_load", "load_ratio_box", "models",
              "training", "arrays_file", "arrays_sha256", "checksums", "baseline_equilibrium_machine_q")
 # Every scalar that Kriging.to_dict stores, and its JSON type (numbers: int or float, not bool).
 KRIGING_SCALARS = {
@@ -492,6 +516,7 @@ def _check_document(doc: dict, jpath: Path) -> None:
             raise SurrogateFileError(f"{jpath}: missing key {key!r}")
     checks = (
         ("kneesim_version", lambda v: isinstance(v, str), "a string"),
+        ("pipeline", lambda v: v in PIPELINES, f"one of {list(PIPELINES)}"),
         ("baseline_equilibrium_machine_q", lambda v: v is None or _numbers(v, 5), "null or 5 numbers"),
         ("reference_load", lambda v: v is None or _numbers(v, 2), "null or 2 numbers [Fy N, Tx N·mm]"),
         ("load_ratio_box", lambda v: v is None or (isinstance(v, list) and len(v) == 2
@@ -508,10 +533,13 @@ def _check_document(doc: dict, jpath: Path) -> None:
         if not ok(doc[key]):
             raise bad(key, what, doc[key])
     models = doc["models"]
-    role_of = ({n: "forward" for n in FORWARD_OUTPUTS} | {n: "inverse" for n in INVERSE_OUTPUTS}
+    direct = doc["pipeline"] == "direct"
+    forward_outputs = DIRECT_OUTPUTS if direct else FORWARD_OUTPUTS
+    inverse_outputs = REFERENCE_OUTPUTS if direct else INVERSE_OUTPUTS
+    role_of = ({n: "forward" for n in forward_outputs} | {n: "inverse" for n in inverse_outputs}
                | {n + REFERENCE_SUFFIX: "reference" for n in REFERENCE_OUTPUTS})
     referenced = tuple(n + REFERENCE_SUFFIX for n in REFERENCE_OUTPUTS) if doc["reference_load"] is not None else ()
-    required = FORWARD_OUTPUTS + LOAD_OUTPUTS + referenced
+    required = forward_outputs + (() if direct else LOAD_OUTPUTS) + referenced
     stray = [n for n in models if role_of.get(n) == "reference" and not referenced]
     if stray:
         raise SurrogateFileError(f"{jpath}: unexpected key 'models.{stray[0]}' (a reference model without a reference_load)")
@@ -521,7 +549,8 @@ def _check_document(doc: dict, jpath: Path) -> None:
     for name, entry in models.items():
         where = f"models.{name}"
         if name not in role_of:
-            raise SurrogateFileError(f"{jpath}: unexpected key {where!r} (no such output)")
+            raise SurrogateFileError(f"{jpath}: unexpected key {where!r} (no such output of the "
+                                     f"{doc['pipeline']} pipeline)")
         if not isinstance(entry, dict):
             raise bad(where, "an object", entry)
         for key in ("role", "inputs", "scalars", "arrays"):

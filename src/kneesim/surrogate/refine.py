@@ -364,7 +364,8 @@ def _refit(model, training: dict, space, settings: RefineSettings, kw: dict, ext
     if model.reference_load is not None:
         reference = reference_models(inverse, model.meta["build_settings"]["reference_tolerance"])
     reduced = reduce_poses(training["poses"], reference or inverse, model.reference_load)
-    forward = _fit_all(_forward_jobs(reduced, training["loads"], space), model.forward, settings, kw, executor, chosen)
+    forward = _fit_all(_forward_jobs(reduced, training["loads"], space, model.pipeline == "direct"), model.forward,
+                       settings, kw, executor, chosen)
     ratios = None if model.load_ratio_box is None else load_ratio_box(
         training["loads"], model.meta["build_settings"].get("load_ratio_pad") or 0.0)
     meta = {**model.meta, **extra_meta}
