@@ -2,7 +2,8 @@
 
 Usage:
     python benchmarks/bench_implants.py [--out DIR] [--implants builtin,dm,ultracongruent,flat,medial-pivot]
-                                        [--method refined|seed] [--workers 2] [--fallback 1]
+                                        [--method refined|seed] [--pipeline two-stage|direct]
+                                        [--workers 2] [--fallback 1]
 
 For each implant: ``reproduce`` into OUT/<implant> (finished stages are reused: delete a folder
 for a fresh timing), then one table row: the 24 seed figures as error / bound (< 1 meets it),
@@ -24,12 +25,14 @@ from pathlib import Path
 DM = Path(__file__).resolve().parents[2] / "shared" / "data" / "grand_challenge_dm"
 
 
-def _settings(name: str, method: str, fallback=None):
+def _settings(name: str, method: str, fallback=None, pipeline=None):
     from kneesim.contact.spec import ContactSpec, ImplantSpec
     from kneesim.geometry.parametric import VARIANTS
     from kneesim.study.reproduce import StudySettings
 
     build = {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None} if method == "seed" else {}
+    if pipeline is not None:
+        build["pipeline"] = pipeline
     if name == "builtin":
         implant = ImplantSpec()
     elif name == "dm":
@@ -65,6 +68,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("results-implants"))
     ap.add_argument("--implants", default="builtin,dm,ultracongruent,flat,medial-pivot")
     ap.add_argument("--method", choices=("refined", "seed"), default="refined")
+    ap.add_argument("--pipeline", choices=("two-stage", "direct"), default=None,
+                    help="the surrogate's load pipeline (default: the build's default)")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--fallback", type=float, default=None, help="also run with the EF fallback at this factor")
     args = ap.parse_args()
@@ -76,7 +81,8 @@ def main() -> None:
             print(f"skipping dm: {DM} not found")
             continue
         print(f"== {name}", flush=True)
-        report = reproduce(args.out / name, _settings(name, args.method, args.fallback), workers=args.workers, progress=False)
+        settings = _settings(name, args.method, args.fallback, args.pipeline)
+        report = reproduce(args.out / name, settings, workers=args.workers, progress=False)
         rows.append(_row(name, report))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "implants.json").write_text(json.dumps(rows, indent=1))

@@ -97,10 +97,16 @@ def test_cli_method_seed_is_the_studys_pipeline(monkeypatch, tmp_path):
 
     monkeypatch.setattr(rp, "reproduce", fake)
     assert main(["reproduce", "--out", str(tmp_path / "o"), "--method", "seed"]) == 2
-    assert seen["build"] == {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None}
+    assert seen["build"] == {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None,
+                             "pipeline": "two-stage"}
     assert main(["reproduce", "--out", str(tmp_path / "o"), "--refine-rounds", "5"]) == 2
     assert seen["build"] == {"refine": {"rounds": 5}}
+    assert main(["reproduce", "--out", str(tmp_path / "o"), "--pipeline", "direct"]) == 2
+    assert seen["build"] == {"pipeline": "direct"}
+    seen.clear()
     assert main(["reproduce", "--out", str(tmp_path / "o"), "--method", "seed", "--refine-rounds", "2"]) == 2
+    assert main(["reproduce", "--out", str(tmp_path / "o"), "--method", "seed", "--pipeline", "direct"]) == 2
+    assert not seen  # both refused before the study starts
 
 
 def test_surrogate_tracks_ef_even_in_a_reduced_study(study):

@@ -36,6 +36,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--initial", type=int, default=500, help="initial static analyses (default 500)")
     p.add_argument("--margin", type=float, default=0.15, help="screening margin, fraction of each baseline range (default 0.15)")
     p.add_argument("--seed", type=int, default=0, help="Kriging multi-start seed (default 0)")
+    p.add_argument("--pipeline", choices=("two-stage", "direct"), default=None,
+                   help="the surrogate's load pipeline: 'two-stage' (the study's) or 'direct' (all six loads of "
+                        "the pose, one Kriging stage per evaluation; docs/surrogate.md, 'Pipelines'); default: "
+                        "the build's")
     p.add_argument("--builtin", action="store_true",
                    help="use the built-in implant (with the EF options) when summary.json records no contact model")
     add_implant_arguments(p)
@@ -91,7 +95,8 @@ def run(args) -> int:
     sim_dir = Path(args.sim_dir)
     try:
         settings = BuildSettings(n_candidates=args.candidates, n_initial=args.initial, margin=args.margin,
-                                 seed=args.seed, workers=args.workers)
+                                 seed=args.seed, workers=args.workers,
+                                 **({} if args.pipeline is None else {"pipeline": args.pipeline}))
         baseline, summary = read_run(sim_dir)  # only a finished run (status ok) is a baseline
     except RunFolderError as exc:
         raise CliError(f"--from: {exc}") from None

@@ -40,6 +40,10 @@ def add_parser(subparsers) -> None:
                    help="surrogate build: 'refined' (default: the study's pipeline, then infill rounds at the "
                         "states the surrogate's own simulation visits, checked by EF there; docs/surrogate.md) "
                         "or 'seed' (the study's pipeline exactly)")
+    p.add_argument("--pipeline", choices=("two-stage", "direct"), default=None,
+                   help="refined method: the surrogate's load pipeline: 'two-stage' (the study's: Fy, Tx of the "
+                        "pose, then the other loads of Fy, Tx and the pose) or 'direct' (all six loads of the pose, "
+                        "one Kriging stage per evaluation; docs/surrogate.md, 'Pipelines'); default: the build's")
     p.add_argument("--refine-rounds", type=int, default=None,
                    help="refined method: infill rounds at most (default 6; it stops earlier once the EF check meets half the seed bounds)")
     p.add_argument("--fallback", type=float, default=None, metavar="FACTOR",
@@ -70,7 +74,13 @@ def run(args) -> int:
     if args.refine_rounds is not None and (args.refine_rounds < 0 or args.method == "seed"):
         raise CliError(f"--refine-rounds {args.refine_rounds}: must be >= 0, and only with --method refined "
                        "(the seed method has no refinement)")
+    if args.pipeline is not None:
+        if args.method == "seed" and args.pipeline != "two-stage":
+            raise CliError(f"--pipeline {args.pipeline}: the seed method is the study's two-stage pipeline; "
+                           "use --method refined or leave --pipeline out")
+        build["pipeline"] = args.pipeline
     if args.method == "seed":
+        build["pipeline"] = "two-stage"
         build["refine"] = {"rounds": 0}
         build["max_fit_points"] = None
         build["noise_bounds"] = None
