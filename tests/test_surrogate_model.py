@@ -222,6 +222,10 @@ def _edited(doc: dict, edit) -> dict:
     (lambda d: d.update(note="hand edit"), "unexpected key 'note'"),
     (lambda d: d.pop("checksums"), "missing key 'checksums'"),
     (lambda d: d.update(baseline_equilibrium_machine_q=[0, 0]), "'baseline_equilibrium_machine_q' must be"),
+    # format 7: the pipeline says which models the loads come from
+    (lambda d: d.pop("pipeline"), "missing key 'pipeline'"),
+    (lambda d: d.update(pipeline="one-stage"), "'pipeline' must be one of"),
+    (lambda d: d.update(pipeline="direct"), "'models.Fx.role' must be 'forward', got 'inverse'"),  # a two-stage model
 ])
 def test_any_edit_of_model_json_is_named(built, tmp_path, edit, key):
     d = _copy(built[0], tmp_path / "m")

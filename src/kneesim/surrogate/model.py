@@ -509,7 +509,8 @@ def _type_name(value) -> str:
 def _check_document(doc: dict, jpath: Path) -> None:
     """Every key that loading reads is present with its type (SurrogateFileError naming it)."""
     def bad(key: str, what: str, value) -> SurrogateFileError:
-        return SurrogateFileError(f"{jpath}: {key!r} must be {what}, got {_type_name(value)}")
+        got = repr(value) if isinstance(value, str) and len(value) < 40 else _type_name(value)
+        return SurrogateFileError(f"{jpath}: {key!r} must be {what}, got {got}")
 
     for key in _RESERVED:
         if key not in doc:
