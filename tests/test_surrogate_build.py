@@ -162,6 +162,14 @@ def test_direct_pipeline_is_one_stage_of_six_loads_and_as_accurate(built, baseli
     assert list(direct.forward) == ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"] and list(direct.inverse) == ["yt", "xr"]
     six = ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"]
     assert all(rep["chosen"][n]["shared_with"] == six for n in six)
+    # direct_kernel "stiff" (the default): Fy and Tx set the kernel, so they are the two-stage
+    # model's own forward models, and the four other loads take that kernel
+    assert settings.direct_kernel == "stiff"
+    for n in ("Fy", "Tx"):
+        assert direct.forward[n].to_dict().keys() == model.forward[n].to_dict().keys()
+        np.testing.assert_array_equal(direct.forward[n].theta_, model.forward[n].theta_)
+        np.testing.assert_array_equal(direct.forward[n].alpha_, model.forward[n].alpha_)
+    np.testing.assert_array_equal(direct.forward["Fx"].theta_, direct.forward["Fy"].theta_)
     data = pack_surrogate(direct)
     assert int(data[P_LOADS]) == 0 and int(data[P_INVERSE_BOX]) == 0
     first = int(data[int(data[P_FORWARD]) + 1])

@@ -68,7 +68,7 @@ MAX_TRAINING_POINTS = 10_000
 # BuildSettings fields that change neither which static analyses run nor their start points.
 _NOT_IN_FINGERPRINT = ("workers", "chunk_size", "trends", "correlations", "reference_load", "load_ratio_pad",
                        "fit_initial_forward", "refine", "kernel_sharing", "max_fit_points", "reference_tolerance",
-                       "noise_bounds", "pipeline")
+                       "noise_bounds", "pipeline", "direct_kernel")
 METHODS = ("refined", "seed")
 TUBE_STORE = "tube_store.jsonl"
 KERNEL_SHARING = ("none", "stage")
@@ -76,7 +76,10 @@ KERNEL_SHARING = ("none", "stage")
 # kernel (kriging.fit_shared): one kernel vector per stage and call instead of one per output.
 # The direct pipeline's six forward models are one group (first: groups are taken in this order
 # and never overlap).
-SHARED_GROUPS = (("Fy", "Tx", "Fx", "Fz", "Ty", "Tz"), ("Fy", "Tx"), ("Fx", "Fz", "Ty", "Tz"), ("yt", "xr"))
+DIRECT_GROUP = ("Fy", "Tx", "Fx", "Fz", "Ty", "Tz")
+SHARED_GROUPS = (DIRECT_GROUP, ("Fy", "Tx"), ("Fx", "Fz", "Ty", "Tz"), ("yt", "xr"))
+FORWARD_OUTPUTS = ("Fy", "Tx")
+DIRECT_KERNELS = ("stiff", "all")
 PIPELINES = ("two-stage", "direct")
 INVERSE_OF_DIRECT = ("yt", "xr")  # the direct pipeline's inverse models: the reference-load pose, static starts
 
@@ -123,7 +126,10 @@ class BuildSettings:
     pipeline: "two-stage" (the study's: Fy, Tx of the pose, then Fx, Fz, Ty, Tz of (Fy, Tx,
     xt, zt, yr, zr)) or "direct": forward models of all six loads of the (reduced) pose, one
     Kriging stage per load evaluation instead of two (the inverse models then are only yt, xr;
-    docs/surrogate.md, "Pipelines").
+    docs/surrogate.md, "Pipelines"). direct_kernel: with kernel_sharing "stage", what sets
+    the direct pipeline's one shared kernel: "stiff" (the likelihood and LOO score of Fy and
+    Tx alone, the stiff loads the dynamics follow most closely; the four others take that
+    kernel) or "all" (the six loads' summed likelihood).
     max_fit_points: at most this many accepted points enter the final fits - those of lowest
     Hammersley index, a space-filling prefix of the nested design - because a fit costs O(n^3)
     (a flat-on-flat design kept 1870 of 5000 candidates, and its CV fits ran past 10 minutes
@@ -154,6 +160,7 @@ class BuildSettings:
     reference_tolerance: float | None = 1e-4
     kernel_sharing: str = "stage"
     pipeline: str = "two-stage"
+    direct_kernel: str = "stiff"
     chunk_size: int = 4
     workers: int | None = None
 
@@ -190,6 +197,8 @@ class BuildSettings:
         bad = [t for t in self.trends if t not in (0, 1, 2, 3)]
         if bad or not self.trends:
             raise ValueError(f"BuildSettings.trends must be a non-empty subset of 0..3, got {self.trends}")
+        if self.direct_kernel not in DIRECT_KERNELS:
+            raise ValueError(f"BuildSettings.direct_kernel must be one of {DIRECT_KERNELS}, got {self.direct_kernel!r}")
         if self.pipeline not in PIPELINES:
             raise ValueError(f"BuildSettings.pipeline must be one of {PIPELINES}, got {self.pipeline!r}")
         if self.kernel_sharing not in KERNEL_SHARING:
@@ -260,24 +269,26 @@ def _fit_pair(X, y, trend: int, correlation: str, kw: dict):
     return model.to_dict(), table[0]
 
 
-def _fit_group(X, Y, trend: int, correlation: str, trends, continuations, kw: dict):
-    """Worker task: one shared fit of a stage's outputs (``kriging.fit_shared``); (Kriging
-    dicts or None, CV rows)."""
+def _fit_group(X, Y, trend: int, correlation: str, trends, continuations, kw: dict, lead=None):
+    """Worker task: one shared fit of a stage's outputs (``kriging.fit_shared``, ``lead`` its
+    outputs that set the kernel); (Kriging dicts or None, CV rows)."""
     from kneesim.surrogate.kriging import fit_shared, n_trend_terms
 
     if X.shape[0] <= n_trend_terms(X.shape[1], trend):
         row = {"trend": int(trend), "correlation": correlation, "shared_trend": int(trend),
                "skipped": f"n = {X.shape[0]} <= {n_trend_terms(X.shape[1], trend)} trend terms"}
         return None, [dict(row) for _ in range(Y.shape[1])]
-    models, rows = fit_shared(X, Y, trend, correlation, trends=trends, continuations=continuations, **kw)
+    models, rows = fit_shared(X, Y, trend, correlation, trends=trends, continuations=continuations, lead=lead, **kw)
     return [m.to_dict() for m in models], rows
 
 
-def _fit_shared_outputs(jobs: dict, pairs, trends, executor, kw: dict, progress: bool, desc: str):
+def _fit_shared_outputs(jobs: dict, pairs, trends, executor, kw: dict, progress: bool, desc: str,
+                        leads: dict | None = None):
     """As :func:`_fit_outputs`, for ``kernel_sharing="stage"``: the outputs of each of
     :data:`SHARED_GROUPS` present in ``jobs`` (same X and options but ``continuation``) fitted
     together per (trend, correlation) pair; the pair with the smallest sum of log LOO RMSEs
-    wins (ties: first pair). Outputs in no group are fitted alone."""
+    wins (ties: first pair). ``leads`` {group: k}: only the group's first k outputs set its
+    kernel and are scored. Outputs in no group are fitted alone."""
     import math
 
     from tqdm.auto import tqdm
@@ -296,8 +307,9 @@ def _fit_shared_outputs(jobs: dict, pairs, trends, executor, kw: dict, progress:
         Y = np.column_stack([jobs[n][1] for n in g])
         options = {k: v for k, v in jobs[g[0]][2].items() if k != "continuation"}
         conts = [jobs[n][2].get("continuation") for n in g]
+        lead = (leads or {}).get(g)
         for t, c in pairs:
-            futs[(g, t, c)] = executor.submit(_fit_group, X, Y, t, c, trends, conts, {**kw, **options})
+            futs[(g, t, c)] = executor.submit(_fit_group, X, Y, t, c, trends, conts, {**kw, **options}, lead)
     done = {}
     with tqdm(total=len(futs), desc=desc + " (shared)", disable=not progress or not futs, unit="fit") as bar:
         for key, fut in futs.items():  # collected in submission order: deterministic
@@ -311,14 +323,14 @@ def _fit_shared_outputs(jobs: dict, pairs, trends, executor, kw: dict, progress:
                 tables.setdefault(name, []).append(row)
             if dicts is None:
                 continue
-            score = sum(math.log(max(r["loo_rmse"], 1e-300)) for r in rows)
+            score = sum(math.log(max(r["loo_rmse"], 1e-300)) for r in rows[: (leads or {}).get(g) or len(rows)])
             if best is None or score < best[0]:
                 best = (score, dicts, rows)
         if best is None:
             raise ValueError(f"no shared Kriging model of {g} could be fitted: {[tables[n] for n in g]}")
         for name, d, row in zip(g, best[1], best[2]):
             models[name] = Kriging.from_dict(d)
-            chosen[name] = {**{k: row[k] for k in ("trend", "correlation", "loo_rmse", "shared_trend")},
+            chosen[name] = {**{k: row[k] for k in ("trend", "correlation", "loo_rmse", "shared_trend", "shared_lead")},
                             "shared_with": list(g)}
     return models, tables, chosen
 
@@ -539,8 +551,10 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
     pairs = [(t, c) for c in settings.correlations for t in settings.trends]
     # Inverse models first: their yt, xr give the reference-load pose the forward models use.
     if settings.kernel_sharing == "stage":
+        leads = {DIRECT_GROUP: len(FORWARD_OUTPUTS)} if settings.direct_kernel == "stiff" else None
+
         def final_fit(jobs, pairs, executor, kw, progress, desc):
-            return _fit_shared_outputs(jobs, pairs, settings.trends, executor, kw, progress, desc)
+            return _fit_shared_outputs(jobs, pairs, settings.trends, executor, kw, progress, desc, leads)
     else:
         final_fit = _fit_outputs
     direct = settings.pipeline == "direct"

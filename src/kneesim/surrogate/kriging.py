@@ -827,7 +827,8 @@ def select_by_cv(X, y, trends=(0, 1, 2, 3), correlations=CORRELATIONS, **kw):
 
 
 # -------------------------------------------------------- outputs sharing one correlation
-def fit_shared(X, Y, trend: int = 3, correlation: str = "gaussian", trends=None, continuations=None, **kw):
+def fit_shared(X, Y, trend: int = 3, correlation: str = "gaussian", trends=None, continuations=None,
+               lead: int | None = None, **kw):
     """K models of the outputs Y (n, K) of the same inputs X (n, d) with one correlation and
     one set of length scales (:meth:`Kriging.shared_theta`, fitted with a trend of order
     ``trend``), each with its own GLS trend, process variance and weights, so that one kernel
@@ -837,7 +838,9 @@ def fit_shared(X, Y, trend: int = 3, correlation: str = "gaussian", trends=None,
     ``trends``: each output's trend order is then chosen among these by its leave-one-out
     RMSE at the shared length scales (None: ``trend`` for all). ``continuations``: K
     ``continuation`` arguments of ``Kriging``, one per output (None: none); it only changes
-    predictions outside the box, not the fit. ``kw`` goes to ``Kriging``.
+    predictions outside the box, not the fit. ``lead``: only the first ``lead`` outputs' summed
+    likelihood sets the length scales (and nugget), which the others then share (None: all K),
+    e.g. the stiff loads whose accuracy the dynamics need most. ``kw`` goes to ``Kriging``.
     Returns (models [K], rows [K]): rows as :func:`select_by_cv`'s, plus ``shared_trend``
     (the order the length scales were fitted with) and ``shared_neg_log_likelihood``.
     """
@@ -848,9 +851,11 @@ def fit_shared(X, Y, trend: int = 3, correlation: str = "gaussian", trends=None,
     kw.pop("continuation", None)
     if continuations is not None and len(continuations) != Y.shape[1]:
         raise ValueError(f"fit_shared: {len(continuations)} continuations for {Y.shape[1]} outputs")
+    if lead is not None and not (1 <= int(lead) <= Y.shape[1]):
+        raise ValueError(f"fit_shared: lead must be in 1..{Y.shape[1]} or None, got {lead!r}")
     start = time.perf_counter()
     joint = Kriging(trend=trend, correlation=correlation, **kw)
-    theta = joint.shared_theta(X, Y)
+    theta = joint.shared_theta(X, Y if lead is None else Y[:, : int(lead)])
     bounds = (joint.lower_, joint.upper_)
     kw["bounds"] = bounds
     kw["nugget"] = joint.shared_nugget_  # estimated with theta when noise_bounds is given
@@ -873,7 +878,8 @@ def fit_shared(X, Y, trend: int = 3, correlation: str = "gaussian", trends=None,
         rows.append({"trend": int(model.trend), "correlation": correlation, "loo_rmse": rmse,
                      "loo_max_abs": max_abs, "neg_log_likelihood": float(model.neg_log_likelihood_),
                      "theta": theta.tolist(), "nugget_used": float(model.nugget_used_),
-                     "shared_trend": int(trend), "fit_s": time.perf_counter() - start})
+                     "shared_trend": int(trend), "shared_lead": None if lead is None else int(lead),
+                     "fit_s": time.perf_counter() - start})
     return models, rows
 
 

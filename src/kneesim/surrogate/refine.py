@@ -327,7 +327,8 @@ def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor
         options = {**kw, **{k: v for k, v in jobs[g[0]][2].items() if k != "continuation"}}
         shared = {"trend": int(chosen[g[0]].get("shared_trend", old[g[0]].trend)), "correlation": old[g[0]].correlation,
                   "trends": sorted({old[n].trend for n in g} | {int(chosen[g[0]].get("shared_trend", old[g[0]].trend))}),
-                  "continuations": [jobs[n][2].get("continuation") for n in g]}
+                  "continuations": [jobs[n][2].get("continuation") for n in g],
+                  "lead": chosen[g[0]].get("shared_lead")}
         group_tasks[g] = (X, Y, options, shared)
     tasks = {}
     for name, (X, y, options) in jobs.items():
