@@ -30,7 +30,8 @@ def _settings(name: str, method: str, fallback=None, pipeline=None):
     from kneesim.geometry.parametric import VARIANTS
     from kneesim.study.reproduce import StudySettings
 
-    build = {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None} if method == "seed" else {}
+    build = {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None,
+             "pipeline": "two-stage"} if method == "seed" else {}
     if pipeline is not None:
         build["pipeline"] = pipeline
     if name == "builtin":

@@ -57,12 +57,18 @@ def test_report_counts_are_consistent(built, baseline):
     # Accepted training outputs lie inside the reasonable design space.
     outs = np.column_stack([model.training["loads"][:, [0, 2, 4, 5]], model.training["poses"][:, [1, 3]]])
     assert not space.outside_margin(OUTPUT_NAMES, outs, SMALL.margin).any()
-    # CV table: one row per (trend, correlation) pair for each of the 8 outputs, chosen = min LOO.
+    # CV table: one row per (trend, correlation) pair for each output; a kernel-sharing group's
+    # chosen pair has the smallest sum of log LOO RMSEs over the outputs that lead its kernel
+    # (the direct pipeline's: Fy, Tx), and every output in it takes that pair's fit
     for name, rows in report["cv_table"].items():
         assert len(rows) == 2
-        best = min(rows, key=lambda r: r["loo_rmse"])
-        assert report["chosen"][name]["loo_rmse"] == best["loo_rmse"]
-    assert set(report["chosen"]) == {"Fy", "Tx", *OUTPUT_NAMES}
+        chosen = report["chosen"][name]
+        group = chosen["shared_with"]
+        lead = group[: chosen["shared_lead"] or len(group)]
+        scores = [sum(np.log(report["cv_table"][n][k]["loo_rmse"]) for n in lead) for k in range(len(rows))]
+        assert chosen["loo_rmse"] == rows[int(np.argmin(scores))]["loo_rmse"]
+    assert set(report["chosen"]) == {"Fy", "Tx", "Fx", "Fz", "Ty", "Tz", "yt", "xr"}
+    assert report["chosen"]["Fx"]["shared_with"] == ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"]  # the default: direct
 
 
 def _fingerprint(out):
@@ -114,10 +120,15 @@ def test_kernel_sharing_shares_one_kernel_per_stage_and_none_gives_per_output_fi
     from kneesim.surrogate.build import SHARED_GROUPS
     from kneesim.surrogate.compiled import P_FORWARD, P_LOADS, P_REF, pack_surrogate
 
-    out, model, report = built
+    out, _, _ = built
     assert SMALL.kernel_sharing == "stage"  # the default
     shutil.copy(out / STORE_NAME, tmp_path / STORE_NAME)
-    alone, rep = build_surrogate(baseline, MODEL, tmp_path, BuildSettings(**{**SMALL.to_dict(), "kernel_sharing": "none"}),
+    two = {**SMALL.to_dict(), "pipeline": "two-stage"}  # three stages, one kernel each
+    (tmp_path / "shared").mkdir()
+    shutil.copy(out / STORE_NAME, tmp_path / "shared" / STORE_NAME)
+    model, report = build_surrogate(baseline, MODEL, tmp_path / "shared", BuildSettings(**two),
+                                    executor=SerialExecutor(), progress=False)
+    alone, rep = build_surrogate(baseline, MODEL, tmp_path, BuildSettings(**{**two, "kernel_sharing": "none"}),
                                  executor=SerialExecutor(), progress=False)
     assert rep["n_resumed_from_store"] == rep["n_static_analyses"]  # a fit-only setting
     for m, records in ((model, [1, 1, 1]), (alone, [2, 4, 2])):
@@ -153,11 +164,13 @@ def test_direct_pipeline_is_one_stage_of_six_loads_and_as_accurate(built, baseli
     from kneesim.surrogate.kriging_packed import REC_K
     from kneesim.surrogate.model import SurrogateContactModel, load_surrogate
 
-    out, model, report = built
+    out, direct, rep = built
+    assert SMALL.pipeline == "direct"  # the default
     shutil.copy(out / STORE_NAME, tmp_path / STORE_NAME)
-    settings = BuildSettings(**{**SMALL.to_dict(), "pipeline": "direct"})
-    direct, rep = build_surrogate(baseline, MODEL, tmp_path, settings, executor=SerialExecutor(), progress=False)
-    assert rep["n_resumed_from_store"] == rep["n_static_analyses"]  # a fit-only setting
+    settings = SMALL
+    model, two = build_surrogate(baseline, MODEL, tmp_path, BuildSettings(**{**SMALL.to_dict(), "pipeline": "two-stage"}),
+                                 executor=SerialExecutor(), progress=False)
+    assert two["n_resumed_from_store"] == two["n_static_analyses"]  # a fit-only setting
     assert direct.pipeline == "direct" and model.pipeline == "two-stage"
     assert list(direct.forward) == ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"] and list(direct.inverse) == ["yt", "xr"]
     six = ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"]
@@ -198,11 +211,12 @@ def test_direct_pipeline_is_one_stage_of_six_loads_and_as_accurate(built, baseli
     # error estimates for all six loads from the forward models; the file round trip is exact
     sd = direct.load_sd(poses[:5])
     assert sd.shape == (5, 6) and np.all(np.isfinite(sd)) and np.all(sd > 0)
-    back = load_surrogate(tmp_path)
+    back = load_surrogate(out)
     assert back.pipeline == "direct"
     np.testing.assert_array_equal(np.array([back.loads(p) for p in poses]), got)
     np.testing.assert_array_equal(back.load_sd(poses[:5]), sd)
-    assert json.loads((tmp_path / "model.json").read_text())["pipeline"] == "direct"
+    assert json.loads((out / "model.json").read_text())["pipeline"] == "direct"
+    assert json.loads((tmp_path / "model.json").read_text())["pipeline"] == "two-stage"
 
 
 def test_seed_method_keeps_the_two_stage_pipeline():

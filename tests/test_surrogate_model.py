@@ -3,6 +3,7 @@
 import json
 import re
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -36,8 +37,17 @@ def _centre(model):
     return model.training["poses"][np.argsort(model.training["poses"][:, 1])[len(model.training["poses"]) // 2]]
 
 
-def test_loads_follow_the_studys_two_step_evaluation(built):
-    out, model = built
+@pytest.fixture(scope="module")
+def two_stage(tmp_path_factory):
+    out = tmp_path_factory.mktemp("two_stage")
+    model, _ = build_surrogate(synthetic_baseline(MODEL, n=41), MODEL, out, replace(TINY, pipeline="two-stage"),
+                               executor=SerialExecutor(), progress=False)
+    return out, model
+
+
+def test_loads_follow_the_studys_two_step_evaluation(two_stage):
+    out, model = two_stage
+    assert model.pipeline == "two-stage"
     q = _centre(model)
     L = model.loads(q)
     w = model.reduced_pose(q)[None]  # forward models take the pose from the reference-load pose
@@ -46,6 +56,17 @@ def test_loads_follow_the_studys_two_step_evaluation(built):
     z = np.array([[Fy, Tx, q[0], q[2], q[4], q[5]]])  # (Fy, Tx, xt, zt, yr, zr), the training order
     expect = [model.inverse["Fx"].predict(z)[0], Fy, model.inverse["Fz"].predict(z)[0], Tx,
               model.inverse["Ty"].predict(z)[0], model.inverse["Tz"].predict(z)[0]]
+    np.testing.assert_allclose(L, expect, rtol=1e-8, atol=1e-8)  # compiled vs numpy sums
+    np.testing.assert_allclose(L, MODEL.loads(q), rtol=1e-5, atol=5e-5 * np.abs(MODEL.loads(q)).max())
+
+
+def test_loads_of_the_direct_pipeline_are_its_forward_models(built):
+    out, model = built
+    assert model.pipeline == "direct"  # the default
+    q = _centre(model)
+    L = model.loads(q)
+    w = model.reduced_pose(q)[None]
+    expect = [model.forward[n].predict(w)[0] for n in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")]
     np.testing.assert_allclose(L, expect, rtol=1e-8, atol=1e-8)  # compiled vs numpy sums
     # At a training pose the surrogate reproduces the contact model (Kriging interpolates), up
     # to the nugget's residual nugget * alpha_i: with one kernel per stage (the default) the
@@ -225,7 +246,7 @@ def _edited(doc: dict, edit) -> dict:
     # format 7: the pipeline says which models the loads come from
     (lambda d: d.pop("pipeline"), "missing key 'pipeline'"),
     (lambda d: d.update(pipeline="one-stage"), "'pipeline' must be one of"),
-    (lambda d: d.update(pipeline="direct"), "'models.Fx.role' must be 'forward', got 'inverse'"),  # a two-stage model
+    (lambda d: d.update(pipeline="two-stage"), "'models.Fx.role' must be 'inverse', got 'forward'"),  # a direct model
 ])
 def test_any_edit_of_model_json_is_named(built, tmp_path, edit, key):
     d = _copy(built[0], tmp_path / "m")
@@ -259,7 +280,6 @@ def test_pickles_for_worker_processes(built):
 def test_reference_stage_compressed_per_output_without_shared_kernels_or_not_at_all(tmp_path):
     """kernel_sharing "none": yt and xr have their own kernels and are compressed one by one;
     reference_tolerance None keeps the inverse models themselves as the reference stage."""
-    from dataclasses import replace
 
     baseline = synthetic_baseline(MODEL, n=41)
     per_output, _ = build_surrogate(baseline, MODEL, tmp_path / "none", replace(TINY, kernel_sharing="none"),

@@ -36,6 +36,12 @@ def _incomplete_note(report: dict) -> list[str]:
             f"The errors below cover t = {t0:g} to {t1:g} s only; no figure counts as met.", ""]
 
 
+_PIPELINE_TEXT = {
+    "two-stage": "two-stage, the study's (Fy, Tx of the pose; then Fx, Fz, Ty, Tz of Fy, Tx, xt, zt, yr, zr)",
+    "direct": "direct (all six loads of the pose, one shared Kriging kernel; docs/surrogate.md, \"Pipelines\")",
+}
+
+
 def _ef_check_lines(report: dict) -> list[str]:
     """The refinement rounds and the EF check at the surrogate's own states, as Markdown."""
     lines = []
@@ -185,6 +191,8 @@ def render_markdown(report: dict) -> str:
     ]
     for key, value in report["sampling"].items():
         lines.append(f"| {key} | {SEED_SAMPLING.get(key, '-')} | {value} |")
+    if report.get("surrogate_pipeline"):
+        lines += ["", f"Surrogate load pipeline: {_PIPELINE_TEXT.get(report['surrogate_pipeline'], report['surrogate_pipeline'])}."]
     lines += _ef_check_lines(report)
     lines += _sensitivity_lines(report)
     if report.get("out_of_box_queries") is not None:

@@ -291,6 +291,7 @@ def reproduce(
         "ef_check_at_surrogate_states": check["summary"],
         "refinement": _refinement_summary(build_report.get("refinement")),
         "n_training": build_report.get("n_training", build_report.get("n_accepted")),
+        "surrogate_pipeline": surrogate.pipeline,
         "fallback": None if fallback is None else _fallback_summary(ef_result, fb_result, fb_summary, timing, cpu, fallback),
         "ef_sensitivity": sensitivity,
         "out_of_box_queries": sur_summary.get("out_of_box_queries"),

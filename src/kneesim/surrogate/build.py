@@ -123,10 +123,10 @@ class BuildSettings:
     each with its own trend (chosen per output among ``trends`` by LOO), variance and weights;
     (trend, correlation) of the shared fit chosen by the smallest product of the outputs' LOO
     RMSEs. One kernel vector then serves a stage: 3 per load evaluation instead of 8.
-    pipeline: "two-stage" (the study's: Fy, Tx of the pose, then Fx, Fz, Ty, Tz of (Fy, Tx,
-    xt, zt, yr, zr)) or "direct": forward models of all six loads of the (reduced) pose, one
-    Kriging stage per load evaluation instead of two (the inverse models then are only yt, xr;
-    docs/surrogate.md, "Pipelines"). direct_kernel: with kernel_sharing "stage", what sets
+    pipeline: "direct" (default): forward models of all six loads of the (reduced) pose, one
+    Kriging stage per load evaluation instead of two (the inverse models then are only yt, xr),
+    or "two-stage" (the study's, and the seed method's: Fy, Tx of the pose, then Fx, Fz, Ty, Tz
+    of (Fy, Tx, xt, zt, yr, zr)); docs/surrogate.md, "Pipelines". direct_kernel: with kernel_sharing "stage", what sets
     the direct pipeline's one shared kernel: "stiff" (the likelihood and LOO score of Fy and
     Tx alone, the stiff loads the dynamics follow most closely; the four others take that
     kernel) or "all" (the six loads' summed likelihood).
@@ -159,7 +159,7 @@ class BuildSettings:
     max_fit_points: int | None = 1200
     reference_tolerance: float | None = 1e-4
     kernel_sharing: str = "stage"
-    pipeline: str = "two-stage"
+    pipeline: str = "direct"
     direct_kernel: str = "stiff"
     chunk_size: int = 4
     workers: int | None = None
