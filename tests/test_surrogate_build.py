@@ -68,7 +68,9 @@ def test_report_counts_are_consistent(built, baseline):
         scores = [sum(np.log(report["cv_table"][n][k]["loo_rmse"]) for n in lead) for k in range(len(rows))]
         assert chosen["loo_rmse"] == rows[int(np.argmin(scores))]["loo_rmse"]
     assert set(report["chosen"]) == {"Fy", "Tx", "Fx", "Fz", "Ty", "Tz", "yt", "xr"}
-    assert report["chosen"]["Fx"]["shared_with"] == ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"]  # the default: direct
+    # the default pipeline "auto" of a build without refinement: the study's two-stage one
+    assert SMALL.pipeline == "auto" and report["pipeline"] == model.pipeline == "two-stage"
+    assert report["chosen"]["Fx"]["shared_with"] == ["Fx", "Fz", "Ty", "Tz"]
 
 
 def _fingerprint(out):
@@ -164,13 +166,13 @@ def test_direct_pipeline_is_one_stage_of_six_loads_and_as_accurate(built, baseli
     from kneesim.surrogate.kriging_packed import REC_K
     from kneesim.surrogate.model import SurrogateContactModel, load_surrogate
 
-    out, direct, rep = built
-    assert SMALL.pipeline == "direct"  # the default
+    out, model, report = built
+    assert model.pipeline == "two-stage"  # "auto" without refinement
     shutil.copy(out / STORE_NAME, tmp_path / STORE_NAME)
-    settings = SMALL
-    model, two = build_surrogate(baseline, MODEL, tmp_path, BuildSettings(**{**SMALL.to_dict(), "pipeline": "two-stage"}),
-                                 executor=SerialExecutor(), progress=False)
-    assert two["n_resumed_from_store"] == two["n_static_analyses"]  # a fit-only setting
+    settings = BuildSettings(**{**SMALL.to_dict(), "pipeline": "direct"})
+    direct, rep = build_surrogate(baseline, MODEL, tmp_path, settings, executor=SerialExecutor(), progress=False)
+    assert rep["n_resumed_from_store"] == rep["n_static_analyses"]  # a fit-only setting
+    assert rep["pipeline"] == "direct"
     assert direct.pipeline == "direct" and model.pipeline == "two-stage"
     assert list(direct.forward) == ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"] and list(direct.inverse) == ["yt", "xr"]
     six = ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"]
@@ -211,16 +213,23 @@ def test_direct_pipeline_is_one_stage_of_six_loads_and_as_accurate(built, baseli
     # error estimates for all six loads from the forward models; the file round trip is exact
     sd = direct.load_sd(poses[:5])
     assert sd.shape == (5, 6) and np.all(np.isfinite(sd)) and np.all(sd > 0)
-    back = load_surrogate(out)
+    back = load_surrogate(tmp_path)
     assert back.pipeline == "direct"
     np.testing.assert_array_equal(np.array([back.loads(p) for p in poses]), got)
     np.testing.assert_array_equal(back.load_sd(poses[:5]), sd)
-    assert json.loads((out / "model.json").read_text())["pipeline"] == "direct"
-    assert json.loads((tmp_path / "model.json").read_text())["pipeline"] == "two-stage"
+    assert json.loads((tmp_path / "model.json").read_text())["pipeline"] == "direct"
+    assert json.loads((out / "model.json").read_text())["pipeline"] == "two-stage"
 
 
-def test_seed_method_keeps_the_two_stage_pipeline():
+def test_seed_method_keeps_the_two_stage_pipeline_and_auto_refines_to_direct():
+    from kneesim.surrogate.build import resolve_pipeline
+
     assert BuildSettings.for_method("seed", pipeline="direct").pipeline == "two-stage"
+    auto = BuildSettings()
+    assert auto.pipeline == "auto"
+    assert resolve_pipeline(auto, refines=True) == "direct" and resolve_pipeline(auto, refines=False) == "two-stage"
+    assert resolve_pipeline(BuildSettings(pipeline="two-stage"), refines=True) == "two-stage"
+    assert resolve_pipeline(BuildSettings(pipeline="direct"), refines=False) == "direct"
     with pytest.raises(ValueError, match="pipeline"):
         BuildSettings(pipeline="one-stage")
 

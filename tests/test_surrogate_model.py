@@ -38,16 +38,16 @@ def _centre(model):
 
 
 @pytest.fixture(scope="module")
-def two_stage(tmp_path_factory):
-    out = tmp_path_factory.mktemp("two_stage")
-    model, _ = build_surrogate(synthetic_baseline(MODEL, n=41), MODEL, out, replace(TINY, pipeline="two-stage"),
+def direct(tmp_path_factory):
+    out = tmp_path_factory.mktemp("direct")
+    model, _ = build_surrogate(synthetic_baseline(MODEL, n=41), MODEL, out, replace(TINY, pipeline="direct"),
                                executor=SerialExecutor(), progress=False)
     return out, model
 
 
-def test_loads_follow_the_studys_two_step_evaluation(two_stage):
-    out, model = two_stage
-    assert model.pipeline == "two-stage"
+def test_loads_follow_the_studys_two_step_evaluation(built):
+    out, model = built
+    assert model.pipeline == "two-stage"  # "auto" without refinement
     q = _centre(model)
     L = model.loads(q)
     w = model.reduced_pose(q)[None]  # forward models take the pose from the reference-load pose
@@ -60,9 +60,9 @@ def test_loads_follow_the_studys_two_step_evaluation(two_stage):
     np.testing.assert_allclose(L, MODEL.loads(q), rtol=1e-5, atol=5e-5 * np.abs(MODEL.loads(q)).max())
 
 
-def test_loads_of_the_direct_pipeline_are_its_forward_models(built):
-    out, model = built
-    assert model.pipeline == "direct"  # the default
+def test_loads_of_the_direct_pipeline_are_its_forward_models(direct):
+    out, model = direct
+    assert model.pipeline == "direct"
     q = _centre(model)
     L = model.loads(q)
     w = model.reduced_pose(q)[None]
@@ -246,7 +246,7 @@ def _edited(doc: dict, edit) -> dict:
     # format 7: the pipeline says which models the loads come from
     (lambda d: d.pop("pipeline"), "missing key 'pipeline'"),
     (lambda d: d.update(pipeline="one-stage"), "'pipeline' must be one of"),
-    (lambda d: d.update(pipeline="two-stage"), "'models.Fx.role' must be 'inverse', got 'forward'"),  # a direct model
+    (lambda d: d.update(pipeline="direct"), "'models.Fx.role' must be 'forward', got 'inverse'"),  # a two-stage model
 ])
 def test_any_edit_of_model_json_is_named(built, tmp_path, edit, key):
     d = _copy(built[0], tmp_path / "m")

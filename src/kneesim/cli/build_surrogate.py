@@ -39,7 +39,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--pipeline", choices=("two-stage", "direct"), default=None,
                    help="the surrogate's load pipeline: 'two-stage' (the study's) or 'direct' (all six loads of "
                         "the pose, one Kriging stage per evaluation; docs/surrogate.md, 'Pipelines'); default: "
-                        "the build's")
+                        "two-stage (this command does not refine, and the direct pipeline needs the refinement's "
+                        "points near the path)")
     p.add_argument("--builtin", action="store_true",
                    help="use the built-in implant (with the EF options) when summary.json records no contact model")
     add_implant_arguments(p)

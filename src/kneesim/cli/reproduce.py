@@ -43,7 +43,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--pipeline", choices=("two-stage", "direct"), default=None,
                    help="refined method: the surrogate's load pipeline: 'two-stage' (the study's: Fy, Tx of the "
                         "pose, then the other loads of Fy, Tx and the pose) or 'direct' (all six loads of the pose, "
-                        "one Kriging stage per evaluation; docs/surrogate.md, 'Pipelines'); default: the build's")
+                        "one Kriging stage per evaluation; docs/surrogate.md, 'Pipelines'); default: direct when "
+                        "the build refines (--refine-rounds > 0), else two-stage")
     p.add_argument("--refine-rounds", type=int, default=None,
                    help="refined method: infill rounds at most (default 6; it stops earlier once the EF check meets half the seed bounds)")
     p.add_argument("--fallback", type=float, default=None, metavar="FACTOR",

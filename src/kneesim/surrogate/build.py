@@ -80,7 +80,7 @@ DIRECT_GROUP = ("Fy", "Tx", "Fx", "Fz", "Ty", "Tz")
 SHARED_GROUPS = (DIRECT_GROUP, ("Fy", "Tx"), ("Fx", "Fz", "Ty", "Tz"), ("yt", "xr"))
 FORWARD_OUTPUTS = ("Fy", "Tx")
 DIRECT_KERNELS = ("stiff", "all")
-PIPELINES = ("two-stage", "direct")
+PIPELINES = ("auto", "two-stage", "direct")
 INVERSE_OF_DIRECT = ("yt", "xr")  # the direct pipeline's inverse models: the reference-load pose, static starts
 
 
@@ -123,10 +123,13 @@ class BuildSettings:
     each with its own trend (chosen per output among ``trends`` by LOO), variance and weights;
     (trend, correlation) of the shared fit chosen by the smallest product of the outputs' LOO
     RMSEs. One kernel vector then serves a stage: 3 per load evaluation instead of 8.
-    pipeline: "direct" (default): forward models of all six loads of the (reduced) pose, one
-    Kriging stage per load evaluation instead of two (the inverse models then are only yt, xr),
-    or "two-stage" (the study's, and the seed method's: Fy, Tx of the pose, then Fx, Fz, Ty, Tz
-    of (Fy, Tx, xt, zt, yr, zr)); docs/surrogate.md, "Pipelines". direct_kernel: with kernel_sharing "stage", what sets
+    pipeline: "direct": forward models of all six loads of the (reduced) pose, one Kriging
+    stage per load evaluation instead of two (the inverse models then are only yt, xr); or
+    "two-stage" (the study's, and the seed method's: Fy, Tx of the pose, then Fx, Fz, Ty, Tz
+    of (Fy, Tx, xt, zt, yr, zr)); or "auto" (default, :func:`resolve_pipeline`): direct when
+    the build refines (a tube and infill rounds around the baseline's path), two-stage when it
+    does not - on a sparse box-filling set alone the direct models' simulations ran away where
+    the two-stage ones finished (docs/surrogate.md, "Pipelines"). direct_kernel: with kernel_sharing "stage", what sets
     the direct pipeline's one shared kernel: "stiff" (the likelihood and LOO score of Fy and
     Tx alone, the stiff loads the dynamics follow most closely; the four others take that
     kernel) or "all" (the six loads' summed likelihood).
@@ -159,7 +162,7 @@ class BuildSettings:
     max_fit_points: int | None = 1200
     reference_tolerance: float | None = 1e-4
     kernel_sharing: str = "stage"
-    pipeline: str = "direct"
+    pipeline: str = "auto"
     direct_kernel: str = "stiff"
     chunk_size: int = 4
     workers: int | None = None
@@ -234,6 +237,15 @@ class BuildSettings:
         if unknown:
             raise ValueError(f"BuildSettings: unknown field(s) {unknown}")
         return cls(**d)
+
+
+def resolve_pipeline(settings: BuildSettings, refines: bool) -> str:
+    """The pipeline a build with ``settings`` makes: ``settings.pipeline``, or for "auto"
+    "direct" if the build refines (``refines``: baseline runs given and ``refine.rounds > 0``),
+    else "two-stage"."""
+    if settings.pipeline != "auto":
+        return settings.pipeline
+    return "direct" if refines else "two-stage"
 
 
 def describe_source(source) -> dict:
@@ -557,7 +569,8 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
             return _fit_shared_outputs(jobs, pairs, settings.trends, executor, kw, progress, desc, leads)
     else:
         final_fit = _fit_outputs
-    direct = settings.pipeline == "direct"
+    pipeline = resolve_pipeline(settings, bool(runs) and settings.refine.rounds > 0)
+    direct = pipeline == "direct"
     jobs = _inverse_jobs(tr, space, INVERSE_OF_DIRECT if direct else OUTPUT_NAMES)
     kw = {**kw, "noise_bounds": settings.noise_bounds}  # the final models (the initial ones are the study's)
     models, cv_table, chosen = final_fit(jobs, pairs, executor, kw, progress, "Kriging fits (final inverse, CV)")
@@ -609,7 +622,7 @@ def build_surrogate(baseline, contact, out_dir, settings: BuildSettings = BuildS
         "n_failed_kept": int(len(kept_idx) - len(ok_kept)),
         "n_accepted": n_accepted, "n_fitted": len(accepted), "n_failed": len(failed),
         "failed_by_reason": _reasons(all_done),
-        "cv_table": cv_table, "chosen": chosen, "refinement": refinement,
+        "cv_table": cv_table, "chosen": chosen, "pipeline": model.pipeline, "refinement": refinement,
         "n_training": int(len(model.training["poses"])),
         "build_s": time.perf_counter() - t0, "static_analyses_s": static_s,
         "mean_evaluations_per_analysis": float(np.mean([r.n_evaluations for r in all_done.values()])),
