@@ -44,7 +44,9 @@ from pathlib import Path
 import numpy as np
 
 from kneesim.dynamics.result import SimulationResult
+from kneesim.surrogate.compiled import DIRECT_OUTPUTS, FORWARD_OUTPUTS, LOAD_OUTPUTS, REFERENCE_OUTPUTS
 from kneesim.surrogate.design_space import DesignSpace
+from kneesim.surrogate.model import PIPELINES  # the pipelines a model can have
 from kneesim.surrogate.refine import RefineSettings, refine_surrogate
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES, StaticSettings, run_static_batch
 from kneesim.surrogate.store import STORE_NAME, StaticStore
@@ -76,12 +78,11 @@ KERNEL_SHARING = ("none", "stage")
 # kernel (kriging.fit_shared): one kernel vector per stage and call instead of one per output.
 # The direct pipeline's six forward models are one group (first: groups are taken in this order
 # and never overlap).
-DIRECT_GROUP = ("Fy", "Tx", "Fx", "Fz", "Ty", "Tz")
-SHARED_GROUPS = (DIRECT_GROUP, ("Fy", "Tx"), ("Fx", "Fz", "Ty", "Tz"), ("yt", "xr"))
-FORWARD_OUTPUTS = ("Fy", "Tx")
+DIRECT_GROUP = DIRECT_OUTPUTS
+SHARED_GROUPS = (DIRECT_GROUP, FORWARD_OUTPUTS, LOAD_OUTPUTS, REFERENCE_OUTPUTS)
 DIRECT_KERNELS = ("stiff", "all")
-PIPELINES = ("auto", "two-stage", "direct")
-INVERSE_OF_DIRECT = ("yt", "xr")  # the direct pipeline's inverse models: the reference-load pose, static starts
+PIPELINE_CHOICES = ("auto",) + PIPELINES  # BuildSettings.pipeline; "auto": resolve_pipeline
+INVERSE_OF_DIRECT = REFERENCE_OUTPUTS  # the direct pipeline's inverse models: the reference-load pose, static starts
 
 
 @dataclass(frozen=True)
@@ -129,10 +130,11 @@ class BuildSettings:
     of (Fy, Tx, xt, zt, yr, zr)); or "auto" (default, :func:`resolve_pipeline`): direct when
     the build refines (a tube and infill rounds around the baseline's path), two-stage when it
     does not - on a sparse box-filling set alone the direct models' simulations ran away where
-    the two-stage ones finished (docs/surrogate.md, "Pipelines"). direct_kernel: with kernel_sharing "stage", what sets
-    the direct pipeline's one shared kernel: "stiff" (the likelihood and LOO score of Fy and
-    Tx alone, the stiff loads the dynamics follow most closely; the four others take that
-    kernel) or "all" (the six loads' summed likelihood).
+    the two-stage ones finished (docs/surrogate.md, "Pipelines").
+    direct_kernel: with kernel_sharing "stage", what sets the direct pipeline's one shared
+    kernel: "stiff" (the likelihood and LOO score of Fy and Tx alone, the stiff loads the
+    dynamics follow most closely; the four others take that kernel) or "all" (the six loads'
+    summed likelihood).
     max_fit_points: at most this many accepted points enter the final fits - those of lowest
     Hammersley index, a space-filling prefix of the nested design - because a fit costs O(n^3)
     (a flat-on-flat design kept 1870 of 5000 candidates, and its CV fits ran past 10 minutes
@@ -202,8 +204,8 @@ class BuildSettings:
             raise ValueError(f"BuildSettings.trends must be a non-empty subset of 0..3, got {self.trends}")
         if self.direct_kernel not in DIRECT_KERNELS:
             raise ValueError(f"BuildSettings.direct_kernel must be one of {DIRECT_KERNELS}, got {self.direct_kernel!r}")
-        if self.pipeline not in PIPELINES:
-            raise ValueError(f"BuildSettings.pipeline must be one of {PIPELINES}, got {self.pipeline!r}")
+        if self.pipeline not in PIPELINE_CHOICES:
+            raise ValueError(f"BuildSettings.pipeline must be one of {PIPELINE_CHOICES}, got {self.pipeline!r}")
         if self.kernel_sharing not in KERNEL_SHARING:
             raise ValueError(f"BuildSettings.kernel_sharing must be one of {KERNEL_SHARING}, got {self.kernel_sharing!r}")
         bad = [c for c in self.correlations + (self.initial_correlation,) if c not in ALL_CORRELATIONS]
