@@ -46,6 +46,8 @@ def test_report_has_the_documented_structure(study):
         assert (out / name).stat().st_size > 0, name
     md = (out / "report.md").read_text()
     assert "| Fy_N |" in md and "study" in md
+    # the refined build's "auto" pipeline is the direct one, and the report says so
+    assert on_disk["surrogate_pipeline"] == "direct" and "Surrogate load pipeline: direct" in md
     sens = on_disk["ef_sensitivity"]  # every load offset once, the worst named in report.md
     assert sens["fraction"] == 0.1 and list(sens["per_load"]) == ["Fx", "Fy", "Fz", "Tx", "Ty", "Tz"]
     assert sens["worst"]["ratio"] == max(r["worst_ratio"] for r in sens["per_load"].values())
