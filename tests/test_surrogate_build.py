@@ -177,13 +177,19 @@ def test_direct_pipeline_is_one_stage_of_six_loads_and_as_accurate(built, baseli
     assert list(direct.forward) == ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"] and list(direct.inverse) == ["yt", "xr"]
     six = ["Fy", "Tx", "Fx", "Fz", "Ty", "Tz"]
     assert all(rep["chosen"][n]["shared_with"] == six for n in six)
-    # direct_kernel "stiff" (the default): Fy and Tx set the kernel, so they are the two-stage
-    # model's own forward models, and the four other loads take that kernel
-    assert settings.direct_kernel == "stiff"
+    # direct_kernel "stiff": Fy and Tx set the kernel, so they are the two-stage model's own
+    # forward models, and the four other loads take that kernel; "all" (the default): the six
+    assert BuildSettings().direct_kernel == "all"
+    (tmp_path / "stiff").mkdir()
+    shutil.copy(out / STORE_NAME, tmp_path / "stiff" / STORE_NAME)
+    stiff, _ = build_surrogate(baseline, MODEL, tmp_path / "stiff",
+                               BuildSettings(**{**settings.to_dict(), "direct_kernel": "stiff"}),
+                               executor=SerialExecutor(), progress=False)
     for n in ("Fy", "Tx"):
-        assert direct.forward[n].to_dict().keys() == model.forward[n].to_dict().keys()
-        np.testing.assert_array_equal(direct.forward[n].theta_, model.forward[n].theta_)
-        np.testing.assert_array_equal(direct.forward[n].alpha_, model.forward[n].alpha_)
+        np.testing.assert_array_equal(stiff.forward[n].theta_, model.forward[n].theta_)
+        np.testing.assert_array_equal(stiff.forward[n].alpha_, model.forward[n].alpha_)
+    np.testing.assert_array_equal(stiff.forward["Fx"].theta_, stiff.forward["Fy"].theta_)
+    assert not np.array_equal(direct.forward["Fy"].theta_, model.forward["Fy"].theta_)
     np.testing.assert_array_equal(direct.forward["Fx"].theta_, direct.forward["Fy"].theta_)
     data = pack_surrogate(direct)
     assert int(data[P_LOADS]) == 0 and int(data[P_INVERSE_BOX]) == 0

@@ -132,9 +132,11 @@ class BuildSettings:
     does not - on a sparse box-filling set alone the direct models' simulations ran away where
     the two-stage ones finished (docs/surrogate.md, "Pipelines").
     direct_kernel: with kernel_sharing "stage", what sets the direct pipeline's one shared
-    kernel: "stiff" (the likelihood and LOO score of Fy and Tx alone, the stiff loads the
-    dynamics follow most closely; the four others take that kernel) or "all" (the six loads'
-    summed likelihood).
+    kernel: "all" (default: the six loads' summed likelihood and LOO score; on DM it chose
+    length scales ~20x longer than Fy and Tx alone, and the surrogate cycle took 2555 contact
+    evaluations instead of 3822) or "stiff" (Fy and Tx alone, the stiff loads the dynamics
+    follow most closely: then they are the two-stage build's forward models on the same data,
+    and the four others take their kernel); docs/surrogate.md, "Pipelines".
     max_fit_points: at most this many accepted points enter the final fits - those of lowest
     Hammersley index, a space-filling prefix of the nested design - because a fit costs O(n^3)
     (a flat-on-flat design kept 1870 of 5000 candidates, and its CV fits ran past 10 minutes
@@ -165,7 +167,7 @@ class BuildSettings:
     reference_tolerance: float | None = 1e-4
     kernel_sharing: str = "stage"
     pipeline: str = "auto"
-    direct_kernel: str = "stiff"
+    direct_kernel: str = "all"
     chunk_size: int = 4
     workers: int | None = None
 
