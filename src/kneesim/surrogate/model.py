@@ -3,12 +3,12 @@
 ``SurrogateContactModel.loads(pose)`` follows the study: first ``Fy`` and ``Tx`` from the six pose
 parameters ``(xt, yt, zt, xr, yr, zr)``, then ``Fx, Fz, Ty, Tz`` from the sample inputs
 ``(Fy, Tx, xt, zt, yr, zr)`` - the same column order the inverse models were trained with
-(:data:`kneesim.surrogate.static.SAMPLE_NAMES`). That is the *two-stage* pipeline. A model of the
-*direct* pipeline (``pipeline``, :class:`kneesim.surrogate.build.BuildSettings`) instead has
-forward models of all six loads, functions of the same (reduced) pose, sharing one kernel: one
-Kriging stage per call instead of two (docs/surrogate.md, "Pipelines"); its inverse models are
-only ``yt`` and ``xr`` (the reference-load pose, static starts). It is evaluated by the one implementation of
-that pipeline, :func:`kneesim.surrogate.compiled.surrogate_loads_packed`, on the model's own
+(:data:`kneesim.surrogate.static.SAMPLE_NAMES`). That is the *two-stage* pipeline. A model of
+the *direct* pipeline (``pipeline``, :class:`kneesim.surrogate.build.BuildSettings`) instead
+has forward models of all six loads, functions of the same (reduced) pose, sharing one kernel:
+one Kriging stage per call instead of two (docs/surrogate.md, "Pipelines"); its inverse models
+are only ``yt`` and ``xr`` (the reference-load pose, static starts). Either is evaluated by
+the one implementation of the pipeline, :func:`kneesim.surrogate.compiled.surrogate_loads_packed`, on the model's own
 packed array - the same call the compiled simulator makes.
 
 Reference-load pose (``reference_load``): ``Fy`` is a very stiff function of ``yt`` (tens of kN
@@ -241,8 +241,8 @@ class SurrogateContactModel(ContactModel):
         ``poses`` (m, 6) [mm, deg]: from each load's Kriging standard deviation
         (:meth:`kneesim.surrogate.kriging.Kriging.predict_sd`) - Fy, Tx from the forward models
         at the reduced pose, Fx, Fz, Ty, Tz from the inverse models at (Fy, Tx, xt, zt, yr, zr)
-        with the predicted Fy, Tx (direct pipeline: all six from the forward models) - through the model's calibrated error model
-        (:meth:`calibrated_sd`: sqrt(noise^2 + (sd_scale x sd)^2), fitted to EF checks at its own
+        with the predicted Fy, Tx (direct pipeline: all six from the forward models) - through
+        the model's calibrated error model (:meth:`calibrated_sd`: sqrt(noise^2 + (sd_scale x sd)^2), fitted to EF checks at its own
         trajectory when it was refined; see :attr:`sd_calibration`). ``loads``: the loads at
         ``poses`` if already known (m, 6), else computed. ``calibrated=False``: the raw Kriging
         sd; ``include_noise=False``: without the noise floor (the interpolation part only). Not
