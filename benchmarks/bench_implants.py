@@ -19,6 +19,7 @@ Timings on a shared 2-core machine move with the other jobs on it.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 from pathlib import Path
 
@@ -30,8 +31,9 @@ def _settings(name: str, method: str, fallback=None, pipeline=None):
     from kneesim.geometry.parametric import VARIANTS
     from kneesim.study.reproduce import StudySettings
 
-    build = {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None,
-             "pipeline": "two-stage"} if method == "seed" else {}
+    from kneesim.surrogate.build import SEED_METHOD_FIELDS
+
+    build = copy.deepcopy(SEED_METHOD_FIELDS) if method == "seed" else {}
     if pipeline is not None:
         build["pipeline"] = pipeline
     if name == "builtin":

@@ -3,6 +3,7 @@ comparison) into one folder."""
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -81,10 +82,9 @@ def run(args) -> int:
                            "use --method refined or leave --pipeline out")
         build["pipeline"] = args.pipeline
     if args.method == "seed":
-        build["pipeline"] = "two-stage"
-        build["refine"] = {"rounds": 0}
-        build["max_fit_points"] = None
-        build["noise_bounds"] = None
+        from kneesim.surrogate.build import SEED_METHOD_FIELDS
+
+        build.update(copy.deepcopy(SEED_METHOD_FIELDS))
     elif args.refine_rounds is not None:
         build["refine"] = {"rounds": args.refine_rounds}
     if args.fallback is not None:

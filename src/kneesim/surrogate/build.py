@@ -82,6 +82,10 @@ DIRECT_GROUP = DIRECT_OUTPUTS
 SHARED_GROUPS = (DIRECT_GROUP, FORWARD_OUTPUTS, LOAD_OUTPUTS, REFERENCE_OUTPUTS)
 DIRECT_KERNELS = ("stiff", "all")
 PIPELINE_CHOICES = ("auto",) + PIPELINES  # BuildSettings.pipeline; "auto": resolve_pipeline
+# The seed method (the study's pipeline exactly): every accepted point, no refinement, the
+# interpolating Kriging, the two-stage evaluation. BuildSettings fields, as StudySettings.build
+# takes them (BuildSettings.for_method, kneesim reproduce --method seed, bench_implants).
+SEED_METHOD_FIELDS = {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None, "pipeline": "two-stage"}
 INVERSE_OF_DIRECT = REFERENCE_OUTPUTS  # the direct pipeline's inverse models: the reference-load pose, static starts
 
 
@@ -228,10 +232,11 @@ class BuildSettings:
         if method not in METHODS:
             raise ValueError(f"unknown surrogate build method {method!r}; choose from {METHODS}")
         if method == "seed":  # every accepted point, no refinement
-            fields_["refine"] = {**RefineSettings().to_dict(), **(fields_.get("refine") or {}), "rounds": 0}
-            fields_.setdefault("max_fit_points", None)
-            fields_.setdefault("noise_bounds", None)  # the study's Kriging interpolates
-            fields_["pipeline"] = "two-stage"  # the study's evaluation
+            seed = SEED_METHOD_FIELDS
+            fields_["refine"] = {**RefineSettings().to_dict(), **(fields_.get("refine") or {}), **seed["refine"]}
+            fields_.setdefault("max_fit_points", seed["max_fit_points"])
+            fields_.setdefault("noise_bounds", seed["noise_bounds"])
+            fields_["pipeline"] = seed["pipeline"]
         return cls(**fields_)
 
     @classmethod
