@@ -34,7 +34,8 @@ def flat_grid(size_mm: float, n: int) -> ElementGrid:
 
 @pytest.fixture(scope="module")
 def sphere():
-    return trimesh.creation.icosphere(subdivisions=7, radius=R_MM)
+    # 0.6 mm edges: read as its Phong surface (the default) a sphere to ~1e-4 of the force
+    return trimesh.creation.icosphere(subdivisions=5, radius=R_MM)
 
 
 def k_n_per_mm3(params: EFParameters) -> float:
@@ -150,7 +151,7 @@ def test_compartments_split_and_sum(sphere):
 @pytest.mark.parametrize("quadrature", ["centre", "linear"])
 def test_grid_refinement_converges(sphere, quadrature):
     """RMS error over random in-plane offsets (so patch/grid alignment does not decide) falls
-    with every doubling of the grid, down to the faceted sphere's own bias (~0.05 %)."""
+    with every doubling of the grid, down to what is left of the mesh's own bias."""
     params = EFParameters(quadrature=quadrature)
     expected = sphere_force_linear(params, R_MM, D_MM)
     offsets = np.random.default_rng(1).uniform(-0.5, 0.5, (6, 2))
@@ -426,3 +427,78 @@ def test_a_contact_recipe_holds_every_default_so_fingerprints_see_them():
     with pytest.raises(ValueError, match="ImplantSpec.params"):
         ImplantSpec(params={"spacing": 1.0})
     assert ImplantSpec(kind="files", femoral="f.stl", insert="i.stl").params == {}  # files: nothing to resolve
+
+
+def _largest_jump(model, pose_at, s, component: int, candidates: int = 4) -> float:
+    """The largest step of load ``component`` left after bisecting each of the ``candidates``
+    largest changes along ``pose_at(s)`` down to a ~1e-13 mm interval: zero for loads continuous
+    in the pose, the jump itself where they are not."""
+    L = np.array([model.loads(pose_at(x))[component] for x in s])
+    out = 0.0
+    for k in np.argsort(-np.abs(np.diff(L)))[:candidates]:
+        a, b, la, lb = s[k], s[k + 1], L[k], L[k + 1]
+        for _ in range(45):
+            c = 0.5 * (a + b)
+            lc = model.loads(pose_at(c))[component]
+            a, b, la, lb = (a, c, la, lc) if abs(lc - la) > abs(lc - lb) else (c, b, lc, lb)
+        out = max(out, abs(lb - la))
+    return out
+
+
+def test_loads_are_continuous_as_rays_cross_femoral_facet_edges():
+    """A coarse faceted sphere (1.5 mm edges, the scale of real STL exports) slid over a coarse
+    grid: with per-vertex normal gradients no load jumps; with each facet's own (the
+    pre-session-9 term) the element's mean penetration, hence Fy, steps at facet edges."""
+    sph = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    grid = grid_module.flat_grid(12.0, 12.0, (8, 4))
+    s = np.linspace(0.0, 1.5, 301)
+
+    def pose_at(x):
+        return [x, 9.9, 0.3 * x, 0.0, 0.0, 0.0]
+
+    jump = {mode: _largest_jump(EFContactModel(sph, grid, EFParameters(surface=mode)), pose_at, s, 1)
+            for mode in ("smooth", "facets")}
+    assert jump["smooth"] < 1e-6, jump
+    assert jump["facets"] > 0.05, jump  # the check sees a jump where there is one
+
+
+def test_vertex_normal_gradient_is_the_sphere_curvature():
+    """On a sphere the normal's gradient is (I - n n^T) / R: each vertex's G maps a tangent t
+    to t / R (within the faceting error of a 1.5 mm-edge icosphere)."""
+    from kneesim.geometry.phong import normal_gradients
+
+    R = 10.0
+    sph = trimesh.creation.icosphere(subdivisions=3, radius=R)
+    model = EFContactModel(sph, flat_grid(4.0, 4), EFParameters())
+    n = model._vert_n
+    t = np.cross(n, np.random.default_rng(0).normal(size=n.shape))
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    G = model._normal_grad
+    assert G.shape == (len(n), 3, 3)
+    err = np.linalg.norm(np.einsum("vjm,vm->vj", G, t) - t / R, axis=1) * R
+    assert np.max(err) < 0.05, np.max(err)
+    facet = normal_gradients(model._faces, n, model._tri_e, model._tri_gram_inv,
+                              np.ones(len(model._faces)), per_vertex=False)
+    assert facet.shape == (len(model._faces), 3, 3)
+
+
+def test_bad_surface_rejected():
+    with pytest.raises(ValueError, match="surface"):
+        EFParameters(surface="phong")
+
+
+def test_a_coarse_faceted_sphere_gives_the_smooth_sphere_closed_form():
+    """An icosphere of 1.5 mm edges (R = 10 mm) 0.4 mm into the layer: the flat facets' chords
+    lie up to h^2/8R = 0.03 mm inside the sphere and lose ~14 % of the force; their Phong
+    surface (``surface="smooth"``) gives the closed form of the true sphere."""
+    params = EFParameters()
+    expected = sphere_force_linear(params, 10.0, 0.4)
+    sph = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    grid = grid_module.flat_grid(12.0, 12.0, (48, 24))
+    for quadrature in ("linear", "centre"):  # the two ray paths (compiled loop, numpy)
+        got = {}
+        for mode in ("smooth", "facets"):
+            model = EFContactModel(sph, grid, EFParameters(surface=mode, quadrature=quadrature))
+            got[mode] = np.array([model.loads([x, 9.6, 0.7 * x, 0, 0, 0])[1] for x in np.linspace(0, 1, 5)])
+        assert np.max(np.abs(got["smooth"] / expected - 1)) < 0.003, (quadrature, got)
+        assert np.mean(got["facets"]) < 0.9 * expected, (quadrature, got)

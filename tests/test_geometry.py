@@ -442,3 +442,26 @@ def test_medial_pivot_variant_has_a_conforming_medial_and_a_flat_lateral_dish():
     z = np.unique(np.round(mesh.vertices[:, 2], 9))
     h = insert_height_mm(p, x0 + 20.0, z)
     assert np.max(np.abs(np.diff(h))) < 1.0
+
+
+def test_grid_centres_lie_on_the_smooth_surface_the_facets_sample():
+    """A spherical dish (R = 40 mm, the ultracongruent sagittal radius) meshed at 3 mm: element
+    centres on its Phong surface (build_grid's default) are within a micrometre of the sphere;
+    on the flat facets they sit up to h^2/8R above it (the dish is concave)."""
+    R, h = 40.0, 3.0
+    u = np.arange(-18.0, 18.0 + 1e-9, h)
+    X, Z = np.meshgrid(u, u, indexing="ij")
+    height = lambda x, z: R - np.sqrt(R * R - x * x - z * z)  # noqa: E731
+    verts = np.stack([X, height(X, Z), Z], axis=-1).reshape(-1, 3)
+    n = len(u)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel()
+    dish = trimesh.Trimesh(verts, np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)]), process=False)
+    assert np.all(dish.face_normals[:, 1] > 0)  # articular side up, as build_grid expects
+    err = {}
+    for smooth in (True, False):
+        g = build_grid(dish, shape=(16, 8), split_z_mm=0.0, margin_mm=4.0, smooth=smooth)
+        c = g.centers
+        err[smooth] = np.abs(c[:, 1] - height(c[:, 0], c[:, 2]))
+    assert err[True].max() < 0.001, err[True].max()  # measured 0.2 µm
+    assert err[False].max() > 0.03, err[False].max()  # measured 78 µm (the 4.2 mm diagonals)

@@ -16,6 +16,11 @@ the insert-frame origin, ``T = sum c_i x F_i`` (N mm). The physical contact poin
 ``c_i - d_i n_i`` (on the femoral surface), but that differs from ``c_i`` only along ``F_i``, so
 the torque is identical for either choice.
 
+By default (``EFParameters.surface="smooth"``) both meshes are read as the smooth surfaces their
+facets sample: each hit on a flat femoral facet is moved along its ray to the facet's Phong
+surface, and the insert's element centres lie on its own (:mod:`kneesim.geometry.phong`;
+docs/contact.md, "Meshes read as smooth surfaces").
+
 Ray casting uses embreex directly (one scene built once in the femoral frame; rays are moved into
 it each call with the inverse pose). trimesh's ``RayMeshIntersector`` wraps the same library but
 has no maximum ray distance and copies/rescales the rays each call; limiting each ray to
@@ -63,10 +68,15 @@ from kneesim.contact.laws import (
     pressure_mpa,
 )
 from kneesim.geometry.grid import LATERAL, MEDIAL, ElementGrid, lattice_spacing, worn_grid
+from kneesim.geometry.phong import (crease_weights, facet_frames, facet_point_normal, normal_gradients,
+                                    phong_bulge, phong_ray_distance, phong_shift)
 from kneesim.geometry.pose import pose_to_transform
 
 
 QUADRATURES = ("linear", "centre")
+# How the meshes are read: "smooth" (their Phong surfaces, EFParameters.surface) or the flat
+# "facets" (before session 9; kept to reproduce older results).
+SURFACES = ("smooth", "facets")
 # Linear quadrature: rays run REACH_SLOPE x (element half-diagonal) past L, so an element whose
 # centre is clear is still found while a corner touches, where the femur's slope relative to the
 # element is below it. Steeper, an element enters with a small jump (~ REACH_SLOPE x edge / 8
@@ -88,6 +98,16 @@ class EFParameters:
     slope taken from the hit femoral facet (see the module docstring); loads are then smooth in
     the pose as the patch edge sweeps over elements. ``"centre"``: the law at the element centre
     (classic midpoint EF).
+    surface: how the meshes are read. ``"smooth"`` (default): as samples of smooth surfaces
+    (:mod:`kneesim.geometry.phong`) - each ray's hit on a flat femoral facet is moved to the
+    facet's Phong surface, the linear quadrature's curvature term uses per-vertex normal
+    gradients (the area-weighted mean of the vertex's facets', interpolated like the normal),
+    and :meth:`from_implant` puts the element centres on the insert's Phong surface.
+    ``"facets"``: the flat facets, each facet's own normal gradient, centres on the insert's
+    facets. A flat chord lies inside a curved surface by up to ``h^2 / 8R`` (~4 µm for DM's
+    0.85 mm facets), a fifth of a light-load penetration: as the femur rolled, facet edges
+    passing the elements at ~100 Hz drove a varus-valgus ringing of ~200 N·mm in swing, and the
+    per-facet gradient made the element mean jump at every facet edge (docs/contact.md).
     """
 
     modulus_mpa: float = UHMWPE_MODULUS_MPA
@@ -96,6 +116,7 @@ class EFParameters:
     law: str = "linear"
     lookback_mm: float | None = None
     quadrature: str = "linear"
+    surface: str = "smooth"
 
     def __post_init__(self):
         foundation_modulus_mpa(self.modulus_mpa, self.poisson)  # validates E and nu
@@ -108,6 +129,8 @@ class EFParameters:
             raise ValueError(f"EF lookback_mm must be > 0 or None, got {self.lookback_mm!r}")
         if self.quadrature not in QUADRATURES:
             raise ValueError(f"EF quadrature must be one of {', '.join(QUADRATURES)}; got {self.quadrature!r}")
+        if self.surface not in SURFACES:
+            raise ValueError(f"EF surface must be one of {', '.join(SURFACES)}; got {self.surface!r}")
 
     @property
     def foundation_modulus_mpa(self) -> float:
@@ -260,7 +283,7 @@ def _element_half_edges(grid: ElementGrid) -> tuple[np.ndarray, np.ndarray, np.n
 
 @njit(cache=True)
 def _linear_hits(R, q, idx, tri, origins, normals, half_a, half_b, insert_curv, tri_v0, tri_n, tri_e,
-                 tri_gram_inv, vert_n, faces, L, keep, d, d_mean, a, b):
+                 tri_gram_inv, vert_n, faces, normal_grad, smooth, vert_p, vert_c, L, keep, d, d_mean, a, b):
     """Per hit ray k (element ``idx[k]``, femoral facet ``tri[k]``): centre penetration d, its
     element mean d_mean and its half-ranges a, b (mm). The elements that may touch
     (``d_mean > -(|a| + |b|)``) are written, in order, to the front of the (k,) outputs, with
@@ -268,15 +291,20 @@ def _linear_hits(R, q, idx, tri, origins, normals, half_a, half_b, insert_curv, 
     from behind: d = L, no slope).
 
     Inputs as in :class:`EFContactModel` (insert frame element data, shifted femoral frame facet
-    data, float64); ``R``, ``q``: the pose's rotation and the shifted translation. A compiled
+    data, float64); ``normal_grad``: the femoral normal's gradient (3, 3) per vertex
+    (``smooth``) or per facet, ``dN = G s`` for a move ``s`` (mm) along the surface; ``smooth``:
+    also move each hit to the Phong surface (:func:`kneesim.geometry.phong.phong_shift`; ``vert_p`` the vertices,
+    ``vert_c`` their crease weights);
+    ``R``, ``q``: the pose's rotation and the shifted translation. A compiled
     loop because it is ~40 small vector operations on a few hundred hits, which numpy would
     spend more time on in call overhead alone than the ray cast takes.
 
     Moving the ray origin by s in the element plane moves the hit by about -(s . N)/(e . N)
     along the ray e (N: the femoral normal there, interpolated from the facet's vertex normals
     so that it is continuous across facet edges), so d changes by g(s) = (s . N)/(e . N); to
-    second order d(xi s) = d_c + xi g + xi^2 g'/2 with g' the change of g along s, whose element
-    mean (g'/6 per edge pair) plus the insert's own curvature term gives d_mean.
+    second order d(xi s) = d_c + xi g + xi^2 g'/2 with g' the change of g along s (from
+    ``dN = G s``, G interpolated like N where ``smooth``), whose element mean (g'/6 per edge
+    pair) plus the insert's own curvature term gives d_mean.
     """
     n_back = 0
     n_out = 0
@@ -285,6 +313,7 @@ def _linear_hits(R, q, idx, tri, origins, normals, half_a, half_b, insert_curv, 
     hf = np.empty(3)
     nf = np.empty(3)
     dn = np.empty(3)
+    G = np.empty((3, 3))
     for kk in range(idx.shape[0]):
         i, f = idx[kk], tri[kk]
         k = n_out  # write position; advanced only if the element may touch
@@ -308,20 +337,15 @@ def _linear_hits(R, q, idx, tri, origins, normals, half_a, half_b, insert_curv, 
         for j in range(3):
             t += (tri_v0[f, j] - o[j]) * tri_n[f, j]
         t /= denom
-        d[k] = min(L - t, L)
-        r1 = 0.0
-        r2 = 0.0
         for j in range(3):
-            rel = o[j] + t * e[j] - tri_v0[f, j]
-            r1 += tri_e[f, 0, j] * rel
-            r2 += tri_e[f, 1, j] * rel
-        u = tri_gram_inv[f, 0, 0] * r1 + tri_gram_inv[f, 0, 1] * r2
-        v = tri_gram_inv[f, 1, 0] * r1 + tri_gram_inv[f, 1, 1] * r2
+            hf[j] = o[j] + t * e[j]  # the hit on the flat facet
+        u, v = facet_point_normal(hf, f, tri_v0, tri_e, tri_gram_inv, faces, vert_n, nf)
         v0, v1, v2 = faces[f, 0], faces[f, 1], faces[f, 2]
-        e_n = 0.0
-        for j in range(3):
-            nf[j] = vert_n[v0, j] + u * (vert_n[v1, j] - vert_n[v0, j]) + v * (vert_n[v2, j] - vert_n[v0, j])
-            e_n += e[j] * nf[j]
+        e_n = e[0] * nf[0] + e[1] * nf[1] + e[2] * nf[2]
+        if smooth and e_n < 0.0:
+            # the Phong surface lies dt nearer along the ray than the flat facet
+            t += phong_shift(hf, 1.0 - u - v, u, v, v0, v1, v2, vert_p, vert_n, vert_c, nf) / e_n
+        d[k] = min(L - t, L)
         d_mean[k] = d[k]
         if e_n >= 0.0:  # interpolated normal faces away: no usable slope, centre value
             if d[k] > 0.0:
@@ -329,24 +353,27 @@ def _linear_hits(R, q, idx, tri, origins, normals, half_a, half_b, insert_curv, 
                 n_out += 1
             continue
         dm = d[k] + insert_curv[i]
+        if smooth:
+            w0 = 1.0 - u - v
+            for j in range(3):
+                for m in range(3):
+                    G[j, m] = w0 * normal_grad[v0, j, m] + u * normal_grad[v1, j, m] + v * normal_grad[v2, j, m]
+        else:
+            for j in range(3):
+                for m in range(3):
+                    G[j, m] = normal_grad[f, j, m]
         for which in range(2):
             h = half_a if which == 0 else half_b
             for j in range(3):
                 hf[j] = h[i, 0] * R[0, j] + h[i, 1] * R[1, j] + h[i, 2] * R[2, j]
-            s1 = 0.0
-            s2 = 0.0
             g = 0.0
             for j in range(3):
-                s1 += tri_e[f, 0, j] * hf[j]
-                s2 += tri_e[f, 1, j] * hf[j]
                 g += hf[j] * nf[j]
             g /= e_n
-            du = tri_gram_inv[f, 0, 0] * s1 + tri_gram_inv[f, 0, 1] * s2
-            dv = tri_gram_inv[f, 1, 0] * s1 + tri_gram_inv[f, 1, 1] * s2
             h_dn = 0.0
             e_dn = 0.0
             for j in range(3):
-                dn[j] = du * (vert_n[v1, j] - vert_n[v0, j]) + dv * (vert_n[v2, j] - vert_n[v0, j])
+                dn[j] = G[j, 0] * hf[0] + G[j, 1] * hf[1] + G[j, 2] * hf[2]
                 h_dn += hf[j] * dn[j]
                 e_dn += e[j] * dn[j]
             dm += (h_dn - g * e_dn) / e_n / 6.0
@@ -466,23 +493,20 @@ class EFContactModel(ContactModel):
         # Embree works in float32: shift the scene to the mesh's box centre to keep precision.
         verts = np.asarray(femoral.vertices, dtype=float)
         self._shift = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
-        tris = np.asarray(femoral.triangles, dtype=float)
-        self._tri_v0 = tris[:, 0, :] - self._shift  # (m, 3) float64, shifted femoral frame
-        e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
-        fn = np.cross(e1, e2)
-        fn_len = np.linalg.norm(fn, axis=1)
-        fn_len[fn_len == 0] = 1.0
-        self._tri_n = fn / fn_len[:, None]
         # Barycentric data of each facet (hit point -> weights of its vertex normals), for the
         # penetration slope of the linear quadrature: interpolated normals make the slope
         # continuous across facet edges (facet normals would jump there, and so would loads).
-        d00, d01, d11 = (np.einsum("ij,ij->i", u, v) for u, v in ((e1, e1), (e1, e2), (e2, e2)))
-        det = d00 * d11 - d01 * d01
-        det[det == 0] = 1.0
-        self._tri_e = np.stack([e1, e2], axis=1)  # (m, 2, 3) mm
-        self._tri_gram_inv = np.stack([d11, -d01, -d01, d00], axis=1).reshape(-1, 2, 2) / det[:, None, None]
-        self._vert_n = np.asarray(femoral.vertex_normals, dtype=float)
         self._faces = np.ascontiguousarray(femoral.faces, dtype=np.int64)
+        self._vert_p = verts - self._shift  # (nv, 3) float64, shifted femoral frame
+        self._tri_v0, self._tri_n, self._tri_e, self._tri_gram_inv, twice_area = facet_frames(self._vert_p, self._faces)
+        self._vert_n = np.asarray(femoral.vertex_normals, dtype=float)
+        self._smooth = params.surface == "smooth"
+        self._normal_grad = normal_gradients(self._faces, self._vert_n, self._tri_e, self._tri_gram_inv,
+                                              twice_area, self._smooth)
+        self._vert_c = crease_weights(self._faces, self._vert_n, self._tri_n) if self._smooth else np.zeros(len(verts))
+        # rays run this much further, so that a facet whose Phong surface reaches an element
+        # while its flat chord does not yet is still found
+        self._bulge = phong_bulge(self._faces, self._vert_p, self._vert_n, self._vert_c) if self._smooth else 0.0
         # Past the look-back (module docstring): the femur's hull vertices in cells (for its
         # lowest point), the elements by ray-origin height, the articular surface by (x, z).
         try:
@@ -507,9 +531,9 @@ class EFContactModel(ContactModel):
             # Rays run a little past L, so that elements whose centre is clear but whose corner
             # touches are found, up to a relative slope of REACH_SLOPE (see there).
             reach = REACH_SLOPE * (np.linalg.norm(self._half_a, axis=1) + np.linalg.norm(self._half_b, axis=1))
-            self._tfar = (self._L + reach).astype(np.float32)
+            self._tfar = (self._L + reach + self._bulge).astype(np.float32)
         else:
-            self._tfar = np.full(grid.n_elements, self._L, dtype=np.float32)
+            self._tfar = np.full(grid.n_elements, self._L + self._bulge, dtype=np.float32)
 
     @classmethod
     def from_implant(cls, implant, grid_shape: tuple[int, int] = (63, 35), params: EFParameters = EFParameters()):
@@ -517,7 +541,8 @@ class EFContactModel(ContactModel):
         element grid on each compartment of its insert."""
         from kneesim.geometry.grid import build_grid  # geometry builds grids; imported lazily
 
-        grid = build_grid(implant.insert, shape=tuple(grid_shape), split_z_mm=implant.split_z_mm)
+        grid = build_grid(implant.insert, shape=tuple(grid_shape), split_z_mm=implant.split_z_mm,
+                          smooth=params.surface == "smooth")
         return cls(implant.femoral, grid, params)
 
     def __reduce__(self):
@@ -563,13 +588,18 @@ class EFContactModel(ContactModel):
             keep = np.empty(idx.size, dtype=np.int64)
             n, n_back = _linear_hits(R, q, idx, tri, self._origins, self._normals, self._half_a, self._half_b,
                                      self._insert_curv, self._tri_v0, self._tri_n, self._tri_e, self._tri_gram_inv,
-                                     self._vert_n, self._faces, self._L, keep, d, d_mean, a, b)
+                                     self._vert_n, self._faces, self._normal_grad, self._smooth, self._vert_p,
+                                     self._vert_c, self._L, keep, d, d_mean, a, b)
             out = keep[:n], d[:n], d_mean[:n], a[:n], b[:n]
         else:
             fn = self._tri_n[tri]
             origins = (self._origins[idx] - q) @ R  # float64, shifted femoral frame
-            denom = np.einsum("ij,ij->i", self._normals[idx] @ R, fn)
+            dirs = self._normals[idx] @ R
+            denom = np.einsum("ij,ij->i", dirs, fn)
             t = np.einsum("ij,ij->i", self._tri_v0[tri] - origins, fn) / np.where(denom == 0, -1.0, denom)
+            if self._smooth:
+                t = phong_ray_distance(origins, dirs, t, tri, self._tri_v0, self._tri_e,
+                                       self._tri_gram_inv, self._faces, self._vert_p, self._vert_n, self._vert_c)
             back = denom >= 0  # ray meets the surface from inside the femur: deeper than L
             d = np.where(back, self._L, np.minimum(self._L - t, self._L))
             keep = d > 0

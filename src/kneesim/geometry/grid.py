@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kneesim.geometry import phong
+
 MEDIAL, LATERAL = 0, 1  # compartment codes; right knee, z lateral, so medial is z < split
 
 
@@ -68,7 +70,8 @@ def _check_shape(shape) -> tuple[int, int]:
     return n, m
 
 
-def build_grid(insert, shape=(63, 35), split_z_mm: float | None = None, margin_mm: float = 0.0) -> ElementGrid:
+def build_grid(insert, shape=(63, 35), split_z_mm: float | None = None, margin_mm: float = 0.0,
+               smooth: bool = True) -> ElementGrid:
     """An N x M element grid on EACH compartment of ``insert`` (a trimesh.Trimesh, insert frame,
     mm, articular surface facing +y).
 
@@ -79,7 +82,9 @@ def build_grid(insert, shape=(63, 35), split_z_mm: float | None = None, margin_m
     normal is the barycentric interpolation of the mesh's vertex normals there (unit, pointing
     up); the area is the cell footprint / n_y, i.e. the surface area of the cell. Elements whose
     ray misses, or where the surface is steeper than ~80 deg (n_y < ``MIN_NORMAL_Y``), are
-    dropped. Order: see the comment above.
+    dropped. Order: see the comment above. smooth: the centre is put on the mesh's Phong
+    surface above or below the facet hit (:mod:`kneesim.geometry.phong`), the smooth surface
+    the facets sample; False: on the flat facet.
     """
     import trimesh  # local: keeps the dataclass importable without the mesh stack
 
@@ -90,6 +95,12 @@ def build_grid(insert, shape=(63, 35), split_z_mm: float | None = None, margin_m
         raise ValueError(f"split_z_mm={split} is outside the insert's z range [{z0:.3f}, {z1:.3f}] mm")
     mg = float(margin_mm)
     boxes = ((MEDIAL, z0 + mg, split - mg), (LATERAL, split + mg, z1 - mg))
+    if smooth:
+        faces = np.asarray(insert.faces, dtype=np.int64)
+        vert_p = np.asarray(insert.vertices, dtype=float)
+        vert_n = np.asarray(insert.vertex_normals, dtype=float)
+        tri_v0, tri_n, tri_e, gram_inv, _ = phong.facet_frames(vert_p, faces)
+        vert_c = phong.crease_weights(faces, vert_n, tri_n)
     parts = []
     for code, za, zb in boxes:
         if x1 - x0 <= 2 * mg or zb <= za:
@@ -100,6 +111,11 @@ def build_grid(insert, shape=(63, 35), split_z_mm: float | None = None, margin_m
         loc, ray, tri = insert.ray.intersects_location(origins, dirs, multiple_hits=False)
         order = np.argsort(ray)  # keep lattice order
         loc, ray, tri = loc[order], ray[order], tri[order]
+        if smooth and len(loc):
+            t = phong.phong_ray_distance(origins[ray], dirs[ray], origins[ray, 1] - loc[:, 1], tri.astype(np.int64),
+                                         tri_v0, tri_e, gram_inv, faces, vert_p, vert_n, vert_c)
+            loc = loc.copy()
+            loc[:, 1] = origins[ray, 1] - t
         bary = trimesh.triangles.points_to_barycentric(insert.triangles[tri], loc)
         vn = insert.vertex_normals[insert.faces[tri]]  # (k, 3, 3)
         nrm = np.einsum("kv,kvc->kc", bary, vn)
