@@ -51,7 +51,8 @@ def _interrupt_and_check(p, out: Path, before: dict[str, bytes]):
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=120)
     err = stderr.decode()
-    assert p.returncode == 130, (p.returncode, err[-2000:])
+    # both streams' ends: a progress bar fills stderr (an exit 1 in CI once showed only that)
+    assert p.returncode == 130, (p.returncode, stdout.decode()[-2000:], err.replace("\r", "\n")[-3000:])
     assert "kneesim: interrupted" in err and "diverged" not in err + stdout.decode()
     assert "Traceback" not in err
     # the complete earlier result survives, byte for byte, and nothing half-written is left

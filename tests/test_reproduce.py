@@ -15,7 +15,10 @@ SMALL = StudySettings(
     # per-output kernels, as when the bounds below were set: with one kernel per stage (the
     # default since issue 12) this ~130-point study's translation RMSE was 0.44 mm
     build={"n_candidates": 1500, "n_initial": 200, "trends": (1, 2), "correlations": ("gaussian", "matern52"),
-           "n_starts": 1, "kernel_sharing": "none"},
+           "n_starts": 1, "kernel_sharing": "none",
+           # no EF-fallback infill run (its Python-callback EF cycle was a third of this study's
+           # time, twice: here and in the resumed build); the real-implant study below keeps it
+           "refine": {"fallback_points": 0}},
 )
 
 
@@ -229,7 +232,8 @@ def test_reduced_study_on_the_real_implant_completes_the_cycle(dm_dir, tmp_path)
     # one refinement round (with none this small surrogate runs away at 53 % of the cycle; the
     # default's six cost ~3 minutes here; the full study: docs)
     settings = StudySettings(contact=ContactSpec(implant=implant, grid=(31, 17)),
-                             build={**SMALL.build, "refine": {"rounds": 1}}, sensitivity_fraction=None)
+                             build={**SMALL.build, "refine": {"rounds": 1, "fallback_points": 100}},
+                             sensitivity_fraction=None)
     report = reproduce(tmp_path, settings, workers=1, progress=False)
     assert report["surrogate_simulation"] == {"status": "ok", "message": "", "complete": True}
     assert report["compared_t_span_s"] == [0.0, 1.0]
