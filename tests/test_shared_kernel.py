@@ -84,12 +84,21 @@ def test_fit_shared_models_are_ordinary_models_at_the_shared_theta():
         np.testing.assert_allclose(m.predict(x), Y[:, k], atol=1e-6 * np.abs(Y[:, k]).max())
 
 
-@pytest.mark.parametrize("d", [6, 3])  # the fused d = 6 pass and the general one
-@pytest.mark.parametrize("correlation", CORRELATIONS)
-def test_group_record_equals_numpy_predict_inside_and_outside(d, correlation):
-    x = _sample(90, d, 4)
+def _group_outputs(x, k):
+    """k smooth outputs (n, k): the three of _outputs, then combinations of them."""
     Y = _outputs(x)
-    conts = [None, ["constant"] * d, [-50.0] + ["linear"] * (d - 1)]
+    extra = [Y[:, 0] + 1e-3 * Y[:, 1], Y[:, 2] * 1e3 - Y[:, 0], np.cos(x[:, 0] + x[:, -1]),
+             10.0 * Y[:, 0] * Y[:, 2] * 1e3, Y[:, 1] * 1e-2 + x[:, 1]]
+    return np.column_stack([Y] + extra)[:, :k]
+
+
+@pytest.mark.parametrize("d, k", [(6, 3), (6, 2), (6, 6), (6, 8), (3, 3)])  # the fused d = 6
+# passes (two outputs, padded up to six), the kernel vector past six outputs, the general d
+@pytest.mark.parametrize("correlation", CORRELATIONS)
+def test_group_record_equals_numpy_predict_inside_and_outside(d, k, correlation):
+    x = _sample(90, d, 4)
+    Y = _group_outputs(x, k)
+    conts = ([None, ["constant"] * d, [-50.0] + ["linear"] * (d - 1)] * 3)[:k]
     models, _ = fit_shared(x, Y, trend=2, correlation=correlation, trends=(0, 2, 3) if d == 3 else (0, 2),
                            continuations=conts, n_starts=1)
     assert len({m.trend for m in models}) >= 1
@@ -99,7 +108,7 @@ def test_group_record_equals_numpy_predict_inside_and_outside(d, correlation):
     q = lo - 0.2 * (hi - lo) + 1.4 * (hi - lo) * np.random.default_rng(5).random((60, d))
     outside = np.any((q < lo) | (q > hi), axis=1)
     assert outside.any() and not outside.all()
-    out = np.empty(3)
+    out = np.empty(k)
     got = np.array([(predict_record_into(p, rec, scratch, out), out.copy())[1] for p in q])
     for k, m in enumerate(models):
         ref = m.predict(q)

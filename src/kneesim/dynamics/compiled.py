@@ -74,8 +74,8 @@ CA_VALID, CA_T, CA_POSE, CA_LOADS, CACHE_LEN = 0, 1, 2, 8, 14  # load cache bloc
 S_INPUTS, S_POSE, S_LOADS, S_APPLIED, S_FORCING = 0, 6, 12, 18, 21
 SCRATCH_LEN = 26
 
-_mass_matrix_into = njit(cache=True)(eom.mass_matrix_into)
-_forcing_into = njit(cache=True)(eom.forcing_into)
+_mass_matrix_into = njit(cache=True, _nrt=False)(eom.mass_matrix_into)
+_forcing_into = njit(cache=True, _nrt=False)(eom.forcing_into)
 
 
 def pack_run(profile, machine, restraint, contact_data=None) -> np.ndarray:
@@ -122,7 +122,7 @@ def reset_counts(data: np.ndarray) -> None:
     data[int(data[H_CACHE]) + CA_VALID] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def profile_inputs(t, data, out):
     """Profile at ``t`` s into ``out`` (6,): flexion (rad, rad/s, rad/s^2), axial N, AP N,
     IE N·mm - the same piecewise cubics as ``LoadProfile.at`` / ``flexion``."""
@@ -147,7 +147,7 @@ def profile_inputs(t, data, out):
     out[5] *= 1e3  # N·m -> N·mm
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def restraint_loads(q, data):
     """(AP force N, IE torque N·mm) of the restraint springs at machine coordinates q."""
     o = int(data[H_RESTRAINT])
@@ -159,7 +159,7 @@ def restraint_loads(q, data):
     return f_ap, t_ie
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def relative_pose_into(q, theta, pose):
     """``machine.relative_pose`` into ``pose`` (6,) [mm, deg]."""
     a, m, psi, s, phi = q[0], q[1], q[2], q[3], q[4]
@@ -179,7 +179,7 @@ def scratch(data, offset, n):
     return data[o:o + n]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def contact_pose(theta, y, data, pose):
     """Relative pose (6,) of state ``y`` at flexion ``theta`` rad into ``pose``; True when it
     differs from the cached pose (the caller must then evaluate the contact and
@@ -194,7 +194,7 @@ def contact_pose(theta, y, data, pose):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def store_loads(data, t, pose, loads):
     """Put ``loads`` (6,) of ``pose`` in the cache and count one contact evaluation."""
     o = int(data[H_CACHE])
@@ -222,7 +222,7 @@ def accelerations_core(t, y, loads, data, dy):
     accelerations_from_inputs(inp, y, loads, data, dy)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def applied_into(inp, q, data, applied):
     """Applied inputs [axial N, AP N, IE N·mm] at machine coordinates ``q`` into ``applied``
     (3,): the profile's (``inp``, :func:`profile_inputs`) with the restraint springs added to
@@ -233,7 +233,7 @@ def applied_into(inp, q, data, applied):
     applied[2] = inp[5] + t_ie
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def forcing_from_applied(inp, y, loads, applied, data, f):
     """Right side f (5,) of ``M du/dt = f`` (generalized forces N, N·mm, minus the
     velocity-dependent inertia terms) at state ``y`` (10,) with contact ``loads`` (6,),

@@ -207,7 +207,7 @@ def integrate(rhs, data, state: RadauState, t_stop: float, t_bound: float, rtol:
 # ---------------------------------------------------------------- linear algebra
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def lu_factor(a, piv):
     """In-place LU with partial pivoting of the square (n, n) ``a`` (float or complex); row
     interchanges in ``piv`` (n,). Returns False if ``a`` is singular."""
@@ -237,7 +237,7 @@ def lu_factor(a, piv):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def lu_solve(a, piv, b):
     """Solve ``A x = b`` in place in ``b`` (n,) with the factors from :func:`lu_factor`."""
     n = a.shape[0]
@@ -262,7 +262,7 @@ def lu_solve(a, piv, b):
 # ---------------------------------------------------------------- the integrator
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _rms(v, scal):
     s = 0.0
     for i in range(v.size):

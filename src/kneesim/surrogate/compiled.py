@@ -150,7 +150,7 @@ def pack_surrogate(model) -> np.ndarray:
     return data
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _eval_stage(x, data, slot, scratch, out):
     """The outputs of the stage whose block offset is in data[slot] at x (6,), into out."""
     b = int(data[slot])
@@ -163,7 +163,7 @@ def _eval_stage(x, data, slot, scratch, out):
         pos += k
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _inside(x, box):
     """True if lower <= x <= upper for all 6 components (box = lower (6), upper (6)); NaN -> False."""
     for j in range(6):
@@ -172,7 +172,7 @@ def _inside(x, box):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _within_ratio(value, fy, lo, hi):
     """value if lo <= value / fy <= hi (then its bits unchanged), else fy times the nearer
     bound (fy > 0)."""
@@ -184,7 +184,7 @@ def _within_ratio(value, fy, lo, hi):
     return value
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _reduce_pose(pose, data, z, w, stage_out, scratch):
     """The forward models' input w (6,): ``pose`` with yt and xr measured from the
     reference-load pose when the model has a reference load (z, stage_out are scratch), else
@@ -207,7 +207,7 @@ def _scratch(data):
             data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])])
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def reduced_pose_packed(pose, data, out):
     """Fill out (6,) with the forward models' input at pose (6,) [mm, deg] (see
     ``SurrogateContactModel.reduced_pose``); data as for :func:`surrogate_loads_packed`."""
@@ -215,7 +215,7 @@ def reduced_pose_packed(pose, data, out):
     _reduce_pose(pose, data, z, out, stage_out, scratch)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def surrogate_loads_packed(pose, data, out):
     """Fill out (6,) with the surrogate loads [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at pose (6,)
     [xt, yt, zt mm, xr, yr, zr deg] (module docstring): Fy, Tx from the (reduced) pose, then

@@ -125,13 +125,13 @@ def record_scratch_size(record: np.ndarray) -> int:
     return int(record[REC_N] + 2 * record[REC_P] + 4 * record[REC_D] + record[REC_K])
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def _distance_term(code, h):
     """One input's share of the correlation argument: |h| (exponential) or h^2."""
     return abs(h) if code == 1 else h * h
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def _correlation_value(code, s):
     """R from the argument s = sum_j _distance_term(w_j u_j - ut[j, i]) (record layout: the
     constants are in w, so gaussian/exponential are exp(-s) and matern52 has q = sqrt(5) r)."""
@@ -141,7 +141,7 @@ def _correlation_value(code, s):
     return _expneg(s)
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def _argument6(code, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i):
     """Correlation argument of point i for d = 6: sum_j _distance_term(u_j - r_j[i])."""
     return (_distance_term(code, u0 - r0[i]) + _distance_term(code, u1 - r1[i])
@@ -149,7 +149,7 @@ def _argument6(code, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i):
             + _distance_term(code, u4 - r4[i]) + _distance_term(code, u5 - r5[i]))
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def predict_record(x, rec, scratch):
     """Prediction (output units) of a one-model record (``pack_kriging``; of a group record:
     its output 0) at x (d,) in input units: :func:`predict_record_into` with its out in the
@@ -161,7 +161,7 @@ def predict_record(x, rec, scratch):
     return out[0]
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def predict_record_into(x, rec, scratch, out):
     """Predictions (output units) of the K models of ``rec`` (``pack_kriging_group``) at x (d,)
     in input units, written to out (K,).
@@ -205,12 +205,12 @@ def predict_record_into(x, rec, scratch, out):
         out[k] = value
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def _sign(a):
     return 1.0 if a > 0.0 else (-1.0 if a < 0.0 else 0.0)
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def _correlation_gradient6(code, u, w, ut, alpha, n, grad):
     """d = 6: sum_i alpha_i R_i and its gradient (written to grad (6,)) in one fused pass, one
     loop per code with six accumulators, so that it vectorises like the plain predictor."""
@@ -262,7 +262,7 @@ def _correlation_gradient6(code, u, w, ut, alpha, n, grad):
     return value
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _predict_scaled_gradient(u, query, rec, scratch, grad, k):
     """Model k of ``rec`` at u (d,) in unit-box coordinates, and its gradient with respect
     to u written to grad (d,) (analytic, as ``Kriging._predict_unit_gradient``), for the
@@ -306,7 +306,7 @@ def _predict_scaled_gradient(u, query, rec, scratch, grad, k):
     return value
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _correlation_gradient_general(code, u, w, ut, alpha, n, d, grad):
     """Any d: sum_i alpha_i R_i, and its gradient written to grad (d,)."""
     value = 0.0
@@ -335,7 +335,7 @@ def _correlation_gradient_general(code, u, w, ut, alpha, n, d, grad):
     return value
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def _kernel_vector6(code, u0, u1, u2, u3, u4, u5, ut, n, out):
     """The kernel vector r (n,) into out for d = 6, from the scaled point's w_j u_j: one loop
     per correlation code (the branch outside the loops, so that each vectorises)."""
@@ -352,7 +352,70 @@ def _kernel_vector6(code, u0, u1, u2, u3, u4, u5, ut, n, out):
             out[i] = _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
+def _group_sums2(code, u0, u1, u2, u3, u4, u5, ut, n, a0, a1, sums):
+    """:func:`_group_sums6` for a group of two outputs (the reference stage's yt, xr)."""
+    r0, r1, r2 = ut[0:n], ut[n : 2 * n], ut[2 * n : 3 * n]
+    r3, r4, r5 = ut[3 * n : 4 * n], ut[4 * n : 5 * n], ut[5 * n : 6 * n]
+    s0 = s1 = 0.0
+    if code == 0:
+        for i in range(n):
+            e = _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+            s0 += a0[i] * e
+            s1 += a1[i] * e
+    elif code == 1:
+        for i in range(n):
+            e = _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+            s0 += a0[i] * e
+            s1 += a1[i] * e
+    else:
+        for i in range(n):
+            e = _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+            s0 += a0[i] * e
+            s1 += a1[i] * e
+    sums[0], sums[1] = s0, s1
+
+
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
+def _group_sums6(code, u0, u1, u2, u3, u4, u5, ut, n, a0, a1, a2, a3, a4, a5, sums):
+    """d = 6, up to six outputs sharing one kernel: sums[k] = sum_i a_k[i] R_i (the weights
+    a0..a5 (n,) each; pass one output's twice to pad a smaller group) in one pass over the
+    points, each exp used six times and no kernel vector written and re-read (faster than the
+    vector and K dot products: docs/performance.md). One loop per correlation code."""
+    r0, r1, r2 = ut[0:n], ut[n : 2 * n], ut[2 * n : 3 * n]
+    r3, r4, r5 = ut[3 * n : 4 * n], ut[4 * n : 5 * n], ut[5 * n : 6 * n]
+    s0 = s1 = s2 = s3 = s4 = s5 = 0.0
+    if code == 0:
+        for i in range(n):
+            e = _correlation_value(0, _argument6(0, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+            s0 += a0[i] * e
+            s1 += a1[i] * e
+            s2 += a2[i] * e
+            s3 += a3[i] * e
+            s4 += a4[i] * e
+            s5 += a5[i] * e
+    elif code == 1:
+        for i in range(n):
+            e = _correlation_value(1, _argument6(1, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+            s0 += a0[i] * e
+            s1 += a1[i] * e
+            s2 += a2[i] * e
+            s3 += a3[i] * e
+            s4 += a4[i] * e
+            s5 += a5[i] * e
+    else:
+        for i in range(n):
+            e = _correlation_value(2, _argument6(2, u0, u1, u2, u3, u4, u5, r0, r1, r2, r3, r4, r5, i))
+            s0 += a0[i] * e
+            s1 += a1[i] * e
+            s2 += a2[i] * e
+            s3 += a3[i] * e
+            s4 += a4[i] * e
+            s5 += a5[i] * e
+    sums[0], sums[1], sums[2], sums[3], sums[4], sums[5] = s0, s1, s2, s3, s4, s5
+
+
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def _kernel_vector(code, u, w, ut, n, d, out):
     """The kernel vector r (n,) into out for any d, at the unit-box point u (d,) (w: the
     record's length-scale weights), one input at a time."""
@@ -375,16 +438,17 @@ def _kernel_vector(code, u, w, ut, n, d, out):
             out[i] = _correlation_value(0, out[i])
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def _predict_scaled(u, rec, scratch, out):
     """The K Kriging predictors of record ``rec`` at u (d,) in unit-box coordinates, into out
-    (K,) (u is read, not written; scratch[:n + p + d] is overwritten).
+    (K,) (u is read, not written; scratch[:n + p + d] and scratch[n + p + 2d : n + p + 3d]
+    are overwritten).
 
-    One model with d = 6 (the per-output surrogate): one fused pass over the points forms the
-    distance, the exp and the weighted sum, with no array written and re-read (faster:
-    docs/performance.md). Several models (a group record) or other d: the kernel vector r (n)
-    in one pass into scratch, then one dot product with each model's weights. All forms
-    vectorise and share _distance_term / _correlation_value / _expneg."""
+    d = 6 and K <= 6 (every stage of the surrogate): one fused pass over the points forms the
+    distance, the exp and the K weighted sums, with no array written and re-read (faster:
+    docs/performance.md). More models or other d: the kernel vector r (n) in one pass into
+    scratch, then one dot product with each model's weights. All forms vectorise and share
+    _distance_term / _correlation_value / _expneg."""
     code = int(rec[REC_CODE])
     d = int(rec[REC_D])
     n = int(rec[REC_N])
@@ -427,6 +491,32 @@ def _predict_scaled(u, rec, scratch, out):
                 c[j] = 2.0 * c[j] - 1.0
             out[0] = acc + _trend_value(c, rec[o : o + p], parent, var, basis)
             return
+        if n_out <= 6:  # one fused pass for the group (padded with output 0's weights)
+            step = p + n
+            a0 = o + p
+            last = n_out - 1
+            sums = scratch[n + p + 2 * d : n + p + 3 * d]  # predict_record_into's v: unused on this path
+            if n_out == 2:
+                _group_sums2(code, u0, u1, u2, u3, u4, u5, ut, n, rec[a0 : a0 + n], rec[a0 + step : a0 + step + n], sums)
+            else:
+                _group_sums6(code, u0, u1, u2, u3, u4, u5, ut, n, rec[a0 : a0 + n],
+                             rec[a0 + min(1, last) * step : a0 + min(1, last) * step + n],
+                             rec[a0 + min(2, last) * step : a0 + min(2, last) * step + n],
+                             rec[a0 + min(3, last) * step : a0 + min(3, last) * step + n],
+                             rec[a0 + min(4, last) * step : a0 + min(4, last) * step + n],
+                             rec[a0 + min(5, last) * step : a0 + min(5, last) * step + n], sums)
+            for j in range(d):
+                c[j] = 2.0 * c[j] - 1.0
+            for k in range(n_out):
+                beta = rec[o + k * step : o + k * step + p]
+                if k == 0:
+                    out[0] = sums[0] + _trend_value(c, beta, parent, var, basis)
+                else:  # the basis is the one output 0's _trend_value wrote
+                    acc = sums[k]
+                    for m in range(p):
+                        acc += beta[m] * basis[m]
+                    out[k] = acc
+            return
         _kernel_vector6(code, u0, u1, u2, u3, u4, u5, ut, n, s)
     else:
         _kernel_vector(code, c, w, ut, n, d, s)
@@ -447,7 +537,7 @@ def _predict_scaled(u, rec, scratch, out):
         o += p + n
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
 def _trend_value(c, beta, parent, var, basis):
     """sum_m beta_m b_m(c) at centred coordinates c, the monomials by the record's recursion
     (b_0 = 1, b_m = b_parent[m] c_var[m]), written to basis (p,) on the way."""
