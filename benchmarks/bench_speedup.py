@@ -15,7 +15,10 @@ reported separately), contact evaluations, steps, and the ratio; for the compile
 (``surrogate_loads_packed`` timed directly in a compiled loop over the poses of the
 surrogate run, best of several rounds, times the run's evaluations) and the rest
 (integrator arithmetic, right-hand side, output recording and Python between chunks:
-the measured CPU minus the Kriging share).
+the measured CPU minus the Kriging share); and the cycle split into the Kriging, the
+dynamics (the compiled right-hand side timed alone with its load cache hit, times the run's
+calls), Radau's own arithmetic (the integrator's CPU minus both) and the output recording
+with Python between chunks (the run's CPU outside the integrator).
 """
 
 from __future__ import annotations
@@ -56,6 +59,42 @@ def kriging_call_s(surrogate, poses, reps: int = 20000, rounds: int = 7) -> floa
     return min(times)
 
 
+@njit  # not cached, as _loop_packed
+def _loop_rhs(f, data, y, reps):
+    """reps calls of the compiled right-hand side f at one state (the load cache hit after the
+    first: the dynamics alone, no contact evaluation); returns a checksum."""
+    dy = np.empty(10)
+    acc = 0.0
+    for _ in range(reps):
+        f(0.0, y.ctypes, dy.ctypes, data.ctypes)
+        acc += dy[5]
+    return acc
+
+
+def dynamics_call_s(surrogate, y0, reps: int = 2000, rounds: int = 40) -> float:
+    """Best-of-``rounds`` CPU seconds of one call of the simulator's compiled right-hand side
+    when the contact loads come from its cache (the Jacobian's velocity columns): the profile,
+    restraints, equations of motion and 5x5 solve, with the default profile and restraint."""
+    from kneesim.dynamics import compiled
+    from kneesim.dynamics.machine import MachineParameters
+    from kneesim.dynamics.profile import builtin_profile
+    from kneesim.dynamics.restraints import ISO_14243_1_2009_CR
+    from kneesim.dynamics.system import packable_profile
+
+    contact_loads, cdata = surrogate.compiled_contact()
+    profile, _ = packable_profile(builtin_profile())
+    data = compiled.pack_run(profile, MachineParameters(), ISO_14243_1_2009_CR, cdata)
+    rhs = compiled.make_compiled_rhs(contact_loads)
+    y = np.ascontiguousarray(y0, dtype=np.float64)
+    _loop_rhs(rhs, data, y, 10)
+    times = []
+    for _ in range(rounds):
+        c0 = time.process_time()
+        _loop_rhs(rhs, data, y, reps)
+        times.append((time.process_time() - c0) / reps)
+    return min(times)
+
+
 def bench_model(path: Path, solvers, repeats: int) -> None:
     from kneesim.contact.spec import ContactSpec, build_contact_model
     from kneesim.dynamics.simulate import simulate
@@ -86,10 +125,16 @@ def bench_model(path: Path, solvers, repeats: int) -> None:
             call = kriging_call_s(surrogate, r.pose)
             total = med["surrogate"]
             integ = r.settings.get("integrator_cpu_s", float("nan"))
+            dyn = dynamics_call_s(surrogate, r.settings["initial_machine_state"]) * r.settings["n_rhs_calls"]
+            kriging = call * evals
             print(f"{solver:8s} surrogate per evaluation: {total / evals * 1e6:.2f} us = Kriging pipeline "
-                  f"{call * 1e6:.2f} us ({100 * call * evals / total:.0f} %) + integrator, rhs, recording and "
-                  f"Python {(total - call * evals) / evals * 1e6:.2f} us; of the run's CPU, "
+                  f"{call * 1e6:.2f} us ({100 * kriging / total:.0f} %) + integrator, rhs, recording and "
+                  f"Python {(total - kriging) / evals * 1e6:.2f} us; of the run's CPU, "
                   f"{integ:.4f} s inside the integrator, {total - integ:.4f} s recording + Python")
+            print(f"{solver:8s} surrogate cycle split: Kriging {kriging * 1e3:.2f} ms, dynamics (rhs without "
+                  f"contact, {r.settings['n_rhs_calls']} calls) {dyn * 1e3:.2f} ms, Radau arithmetic "
+                  f"{(integ - kriging - dyn) * 1e3:.2f} ms, output recording + Python {(total - integ) * 1e3:.2f} ms "
+                  f"(last run's integrator and total; the Kriging and dynamics timed apart, best of rounds)")
 
 
 def main() -> None:
