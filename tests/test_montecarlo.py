@@ -18,7 +18,7 @@ from kneesim.cli.main import main
 from kneesim.contact.analytic import TwoSphereFoundation
 from kneesim.study.cycle_summary import TABLE_COLUMNS
 from kneesim.study.bounds import SEED_BOUNDS
-from kneesim.study.compare import COMPARED, compare
+from kneesim.dynamics.compare import COMPARED, compare
 from kneesim.study.cycle_summary import OUTPUT_NAMES
 from kneesim.study.montecarlo import MonteCarloSettings, run_montecarlo
 from kneesim.study.variables import Variation

@@ -172,3 +172,27 @@ def test_the_stop_test_bounds_the_maximum_error_too():
     assert _met(stats, [None], settings) == float("inf")
     with pytest.raises(ValueError, match="max_tolerance"):
         RefineSettings(max_tolerance=0.0)
+
+
+def test_the_runs_figures_against_their_baselines_join_the_stop_test():
+    """_figures: the seed figures of each surrogate run against its EF baseline - none off for a
+    copy, the offset column named with its ratio, inf for a run that did not finish; a
+    figure_tolerance must be positive or None (the EF check alone)."""
+    import dataclasses
+
+    from kneesim.surrogate.refine import _figures
+
+    base = synthetic_baseline(n=51)
+    same = _figures([base], [dataclasses.replace(base)])
+    assert same == {"worst": 0.0, "worst_figure": same["worst_figure"], "n_met": 24, "of": 24}
+    loads = base.loads.copy()
+    loads[10, 3] += 500.0  # Tx: 2x its 250 N·mm maximum-error bound at one row
+    off = _figures([base], [dataclasses.replace(base, loads=loads)])
+    assert off["worst_figure"] == "mae:Tx_Nmm" and off["worst"] == pytest.approx(2.0)
+    assert off["n_met"] == 23  # the RMSE of one 500 N·mm row in 51 is 70 N·mm: still met
+    stopped = dataclasses.replace(base, status="diverged")
+    assert _figures([base, base], [dataclasses.replace(base), stopped])["worst"] == float("inf")
+    assert _figures([base], [None])["worst"] == float("inf")
+    with pytest.raises(ValueError, match="figure_tolerance"):
+        RefineSettings(figure_tolerance=0.0)
+    assert RefineSettings(figure_tolerance=None).figure_tolerance is None

@@ -7,7 +7,7 @@ import pytest
 
 from kneesim.cli.main import main
 from kneesim.contact.spec import ContactSpec
-from kneesim.study.compare import COMPARED
+from kneesim.dynamics.compare import COMPARED
 from kneesim.study.reproduce import StudySettings, reproduce
 
 SMALL = StudySettings(
@@ -89,6 +89,13 @@ def test_the_ef_check_at_the_surrogate_states_is_what_its_files_say(study):
     assert check["within_2sd_all"] > 0.6  # calibrated on the refinement's own check
     ref = report["refinement"]
     assert ref["rounds"] and ref["n_training_after"] == report["n_training"] > report["sampling"]["n_accepted"]
+    # every round's run was scored by the seed figures against the baseline; the chosen round's
+    # run is the study's surrogate simulation, so its worst figure is the report's
+    from kneesim.study.bounds import figure_ratios
+
+    assert all(r["figures"]["of"] == 24 or r["figures"]["worst"] == float("inf") for r in ref["rounds"])
+    chosen = ref["rounds"][ref["chosen_round"]]["figures"]
+    assert chosen["worst"] == pytest.approx(max(figure_ratios(report).values()), rel=1e-6)
 
 
 def test_cli_method_seed_is_the_studys_pipeline(monkeypatch, tmp_path):

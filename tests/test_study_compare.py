@@ -5,7 +5,7 @@ import pytest
 
 from kneesim.dynamics.result import SimulationResult
 from kneesim.study.bounds import SEED_BOUNDS, check_against_seed, kind_of
-from kneesim.study.compare import COMPARED, compare
+from kneesim.dynamics.compare import COMPARED, compare
 
 
 def _result(t, pose, loads):

@@ -29,7 +29,7 @@ import numpy as np
 
 from kneesim.contact.base import ContactModel
 from kneesim.study.bounds import figure_ratios
-from kneesim.study.compare import compare
+from kneesim.dynamics.compare import compare
 from kneesim.surrogate.targets import LOAD_NAMES, SEED_RMSE_BOUND
 
 

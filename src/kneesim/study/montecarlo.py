@@ -669,7 +669,7 @@ def _ef_check(study: _Study, X, status, tables, wear_model=None, wear_rates=None
     """EF re-runs of ``settings.ef_check`` successful samples (evenly spread over them): RMSE and
     maximum error per trajectory column of the model's run against EF's; with ``wear_model``,
     the wear rate of the EF run's motion beside the sample's (``wear_rates``)."""
-    from kneesim.study.compare import compare
+    from kneesim.dynamics.compare import compare
 
     ok = np.flatnonzero(np.asarray(status) == "ok")
     k = min(study.s.ef_check, ok.size)

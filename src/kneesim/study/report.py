@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from kneesim.study.bounds import SEED_BOUNDS
-from kneesim.study.compare import COMPARED
+from kneesim.dynamics.compare import COMPARED
 
 # The study's own sampling figures (seed abstract), shown beside ours.
 SEED_SAMPLING = {"n_candidates": 5000, "n_initial": 500, "n_screened_kept": 675, "n_accepted": 622}
@@ -47,17 +47,24 @@ def _ef_check_lines(report: dict) -> list[str]:
     lines = []
     ref = report.get("refinement")
     if ref:
+        chosen = ref.get("chosen_round")
         lines += ["", "## Refinement (infill where the surrogate's simulation goes)", "",
-                  f"Stopped: {ref.get('stop')}; training points after: {report.get('n_training')}.", ""]
+                  f"Stopped: {ref.get('stop')}; model kept: round {chosen}; training points after: "
+                  f"{report.get('n_training')}. The figures column is each round's surrogate run against the "
+                  "EF baseline (seed figures met, and the worst one / its bound): part of the stop test, so the "
+                  "study's figures are not out of sample; the EF check below is.", ""]
         if ref.get("rounds"):
-            lines += ["| round | states checked | added (from fallback) | fallback run: EF queries | "
+            lines += ["| round | states checked | added (from fallback) | fallback run: EF queries | figures met (worst / bound) | "
                       + " | ".join(f"RMSE {n}" for n in _LOADS) + " |",
-                      "| --- | --- | --- | --- | " + " | ".join("---" for _ in _LOADS) + " |"]
+                      "| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in _LOADS) + " |"]
             for r in ref["rounds"]:
                 fb = r.get("fallback_run")
                 fb_text = f"{fb['fallbacks']} of {fb['queries']}" if fb else "-"
+                fig = r.get("figures")
+                fig_text = "-" if not fig else (f"{fig['n_met']}/{fig['of']} ({fig['worst']:.2f}, {fig['worst_figure']})"
+                                                if fig["of"] else "run did not finish")
                 lines.append(f"| {r['round']} | {r['n_states']} | {r.get('n_added', 0)} ({r.get('n_added_from_fallback', 0)}) | "
-                             f"{fb_text} | "
+                             f"{fb_text} | {fig_text} | "
                              + " | ".join(_fmt(r["rmse"][n]) if r["rmse"][n] is not None else "-" for n in _LOADS) + " |")
     check = report.get("ef_check_at_surrogate_states")
     if check:

@@ -18,7 +18,7 @@ import numpy as np
 from kneesim._output_dir import staged_output
 from kneesim.contact.spec import ContactSpec, ImplantSpec, build_contact_model
 from kneesim.study.bounds import SEED_BOUNDS, check_against_seed, figure_ratios
-from kneesim.study.compare import compare
+from kneesim.dynamics.compare import compare
 from kneesim.study.error_estimate import surrogate_ef_check, write_ef_check
 from kneesim.study.figure import plot_figure1
 from kneesim.study.report import write_report_json, write_report_md
@@ -369,14 +369,16 @@ def _fallback_summary(ef_result, fb_result, fb_summary: dict, timing: dict, cpu:
 
 def _refinement_summary(refinement: dict | None) -> dict | None:
     """The build's refinement record without its per-run notes' bulk: per round the EF check's
-    RMSE per load and the points added."""
+    RMSE per load, the run's seed figures against the baseline and the points added; the
+    chosen round."""
     if refinement is None:
         return None
     rounds = [{"round": r["round"], "n_states": r["n_states"], "n_added": r.get("n_added", 0),
                "n_added_from_fallback": r.get("n_added_from_fallback", 0), "fallback_run": r.get("fallback_run"),
-               "rmse": {n: v["rmse"] for n, v in r["check"].items()}, "runs": r["runs"]}
+               "rmse": {n: v["rmse"] for n, v in r["check"].items()}, "figures": r.get("figures"), "runs": r["runs"]}
               for r in refinement.get("rounds", [])]
-    return {"stop": refinement.get("stop"), "rounds": rounds, "n_training_after": refinement.get("n_training_after"),
+    return {"stop": refinement.get("stop"), "rounds": rounds, "chosen_round": refinement.get("chosen_round"),
+            "n_training_after": refinement.get("n_training_after"),
             "refine_s": refinement.get("refine_s"), "settings": refinement.get("settings")}
 
 

@@ -201,7 +201,9 @@ def _reduce_pose(pose, data, z, w, stage_out, scratch):
 
 @njit(cache=True)
 def _scratch(data):
-    """(z, w, stage outputs, predictor scratch) views of the scratch area."""
+    """(z, w, stage outputs, predictor scratch) views of the scratch area. Returns views, so it
+    keeps numba's reference counting: call it from counted functions only (a function compiled
+    with ``_nrt=False`` that calls a counted one taking arrays unbalances their counts)."""
     s0 = int(data[P_SCRATCH])
     return (data[s0 + S_Z : s0 + S_Z + 6], data[s0 + S_W : s0 + S_W + 6], data[s0 + S_OUT : s0 + S_OUT + 6],
             data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])])
@@ -211,8 +213,9 @@ def _scratch(data):
 def reduced_pose_packed(pose, data, out):
     """Fill out (6,) with the forward models' input at pose (6,) [mm, deg] (see
     ``SurrogateContactModel.reduced_pose``); data as for :func:`surrogate_loads_packed`."""
-    z, _, stage_out, scratch = _scratch(data)
-    _reduce_pose(pose, data, z, out, stage_out, scratch)
+    s0 = int(data[P_SCRATCH])  # the views of _scratch, made here (this function is not counted)
+    z, stage_out = data[s0 + S_Z : s0 + S_Z + 6], data[s0 + S_OUT : s0 + S_OUT + 6]
+    _reduce_pose(pose, data, z, out, stage_out, data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])])
 
 
 @njit(cache=True, _nrt=False)
@@ -234,7 +237,9 @@ def surrogate_loads_packed(pose, data, out):
         for j in range(6):
             out[j] = np.nan
         return False
-    z, w, stage_out, scratch = _scratch(data)
+    s0 = int(data[P_SCRATCH])  # the views of _scratch, made here (this function is not counted)
+    z, w, stage_out = data[s0 + S_Z : s0 + S_Z + 6], data[s0 + S_W : s0 + S_W + 6], data[s0 + S_OUT : s0 + S_OUT + 6]
+    scratch = data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])]
     _reduce_pose(pose, data, z, w, stage_out, scratch)
     _eval_stage(w, data, P_FORWARD, scratch, stage_out)
     fy, tx = stage_out[0], stage_out[1]

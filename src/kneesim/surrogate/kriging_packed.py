@@ -335,7 +335,7 @@ def _correlation_gradient_general(code, u, w, ut, alpha, n, d, grad):
     return value
 
 
-@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
+@njit(cache=True, fastmath=_FASTMATH)
 def _kernel_vector6(code, u0, u1, u2, u3, u4, u5, ut, n, out):
     """The kernel vector r (n,) into out for d = 6, from the scaled point's w_j u_j: one loop
     per correlation code (the branch outside the loops, so that each vectorises)."""

@@ -14,15 +14,18 @@ surrogate visits" of Eskinazi & Fregly 2015's domain sampling, on the EF model r
    inverse models, (Fy, Tx, xt, zt, yr, zr) -> Fx, Fz, Ty, Tz, yt, xr);
 3. compare EF and surrogate loads there (the *EF check*: RMSE and largest error per load, and
    how many errors lie within 2 of the surrogate's error estimate, :meth:`SurrogateContactModel.
-   load_sd`); stop when every load's RMSE is below ``tolerance`` x the seed's RMSE bound;
+   load_sd`); stop when every load's RMSE is below ``tolerance`` x the seed's RMSE bound and,
+   given one EF baseline per run, the run meets the seed's figures against it
+   (``figure_tolerance``);
 4. otherwise add those states to the training data and refit every model with the (trend,
    correlation) cross-validation chose at the build (``refit="optimise"``, the default: length
    scales by maximum likelihood again; ``"fixed"``: the physical length scales kept, one
    factorisation per model - faster, but on a small build it did not converge: the length
    scales of a box-filling design are too long for the dense tube), and go to 1.
 
-The model returned is the round's whose check scored best (worst load RMSE / seed bound; a run
-that did not finish scores worst): a refit can make the next run worse. Its error estimates
+The model returned is the round's that scored best in both tests together (worst load RMSE /
+its stop bound, worst figure / its bound; a run that did not finish scores worst): a refit can
+make the next run worse. Its error estimates
 are calibrated on its own check (:func:`_calibration`: per load, error ~ N(0, noise^2 + (scale
 x sd)^2) by maximum likelihood; ``sd_scale``, ``sd_noise`` for the full Kriging sd,
 ``fast_sd_scale``, ``fast_sd_noise`` for the fast local one, stored in the model):
@@ -52,7 +55,7 @@ from kneesim.contact.base import LayerPenetrationError
 from kneesim.geometry.pose import POSE_NAMES
 from kneesim.surrogate.model import LOCAL_SD_NEIGHBOURS
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
-from kneesim.surrogate.targets import LOAD_NAMES, SEED_MAX_BOUND, SEED_RMSE_BOUND
+from kneesim.surrogate.targets import LOAD_NAMES, SEED_MAX_BOUND, SEED_RMSE_BOUND, figure_ratios
 
 __all__ = ["RefineSettings", "ef_check", "refine_surrogate"]
 
@@ -91,7 +94,16 @@ class RefineSettings:
     whose plain run failed or checked worse than ``fallback_above`` x the seed RMSE bound (a run
     that far off visits states no simulation should; closer, the plain run's own states teach
     more per point, and on DM, whose EF is rough, the extra points made the surrogate rough:
-    twice the integrator steps, build past 10 min)."""
+    twice the integrator steps, build past 10 min). figure_tolerance: with EF baselines given
+    one per run (the study: one), also require each round's surrogate runs to meet the seed's
+    figures against their baselines - the RMSE and largest error of every pose and load column
+    (:func:`kneesim.surrogate.targets.figure_ratios`) below this fraction of its bound (1: met) -
+    before stopping, and keep the round lowest in both tests together: the EF check at 100
+    states can pass while a hypersensitive design's run still misses a figure (the
+    ultracongruent insert: check RMSE 0.17 of the stop test, Tx maximum 1.18 of its bound;
+    docs/surrogate.md, "Refinement"). The figures are then no longer out of sample (the
+    baseline's own states are training points already); the EF check at the final model's own
+    states stays the independent one. None: the EF check alone."""
 
     rounds: int = 6
     baseline_states: int = 100
@@ -107,6 +119,7 @@ class RefineSettings:
     fallback_points: int = 100
     fallback_tolerance: float = 1.0
     fallback_above: float = 10.0
+    figure_tolerance: float | None = 1.0
 
     def __post_init__(self):
         if int(self.rounds) != self.rounds or self.rounds < 0:
@@ -131,6 +144,8 @@ class RefineSettings:
             raise ValueError(f"RefineSettings: fallback_above must be >= 0, got {self.fallback_above!r}")
         if not (np.isfinite(self.fallback_tolerance) and self.fallback_tolerance > 0):
             raise ValueError(f"RefineSettings: fallback_tolerance must be > 0, got {self.fallback_tolerance!r}")
+        if self.figure_tolerance is not None and not (np.isfinite(self.figure_tolerance) and self.figure_tolerance > 0):
+            raise ValueError(f"RefineSettings: figure_tolerance must be > 0 or None, got {self.figure_tolerance!r}")
         if self.refit not in REFITS:
             raise ValueError(f"RefineSettings: refit must be one of {REFITS}, got {self.refit!r}")
 
@@ -457,7 +472,8 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     e.g. the baseline's profile and restraint) against ``ef_model`` (module docstring).
     space: the build's :class:`~kneesim.surrogate.design_space.DesignSpace`; kw: Kriging keywords
     (n_starts, seed, nugget); runs_key: a string identifying ``runs`` for the resume store;
-    baselines: the EF baseline results (SimulationResult) whose states are added first;
+    baselines: the EF baseline results (SimulationResult) whose states are added first (one
+    per run, in the same order: the runs' figures against them are checked too);
     executor: where the refits run (None: in this process); tube: the tube's solved static
     analyses as {"poses" (m, 6), "ef" (m, 6) loads} (:func:`tube_inputs`), added with the
     baseline states.
@@ -492,6 +508,7 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     bar = tqdm(total=settings.rounds, desc="refinement (surrogate runs, EF checks)", disable=not progress,
                unit="round")
     stop_reason = "rounds exhausted" if settings.rounds else "no refinement asked"
+    use_figures = settings.figure_tolerance is not None and len(baselines) > 0 and len(baselines) == len(runs)
     for k in range(settings.rounds + 1):
         results, notes = _simulate_runs(model, runs, progress)
         poses = _state_poses(results, settings.samples_per_run)
@@ -509,12 +526,17 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         rounds.append(entry)
         score = _score(stats, results)
         met = _met(stats, results, settings)
+        if use_figures:
+            entry["figures"] = _figures(baselines, results)
+            met = max(met, entry["figures"]["worst"] / settings.figure_tolerance)
         if best is None or met < best[0]:
             best = (met, k, model, check)
         if met < 1.0:
             stop_reason = f"every load's EF-check RMSE below {settings.tolerance} x the seed bound" + (
                 "" if settings.max_tolerance is None else
-                f" and its maximum error below {settings.max_tolerance} x the seed's")
+                f" and its maximum error below {settings.max_tolerance} x the seed's") + (
+                "" if not use_figures else
+                f", and every seed figure of the runs against their EF baselines below {settings.figure_tolerance} x its bound")
             break
         if k == settings.rounds:
             break
@@ -562,6 +584,25 @@ def _score(stats: dict, results: list) -> float:
         return float("inf")
     vals = [stats[n]["rmse"] / SEED_RMSE_BOUND[n] for n in LOAD_NAMES if stats[n]["rmse"] is not None]
     return max(vals) if vals else float("inf")
+
+
+def _figures(baselines, results: list) -> dict:
+    """The seed figures of each surrogate run against its EF baseline (same index):
+    {"worst": the largest figure / bound over the runs (inf where a run did not finish),
+    "worst_figure": its name, "n_met": figures below their bounds, "of": figures compared}."""
+    from kneesim.dynamics.compare import compare
+
+    worst, name, n_met, n_of = 0.0, None, 0, 0
+    for b, r in zip(baselines, results):
+        if r is None or r.status != "ok":
+            return {"worst": math.inf, "worst_figure": "a run did not finish", "n_met": 0, "of": 0}
+        ratios = figure_ratios(compare(b, r))
+        n_met += sum(v < 1.0 for v in ratios.values())
+        n_of += len(ratios)
+        k = max(ratios, key=ratios.get)
+        if ratios[k] >= worst:
+            worst, name = float(ratios[k]), k
+    return {"worst": worst, "worst_figure": name, "n_met": int(n_met), "of": int(n_of)}
 
 
 def _check_stats(check: dict) -> dict:
