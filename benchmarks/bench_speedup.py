@@ -133,8 +133,8 @@ def bench_model(path: Path, solvers, repeats: int) -> None:
                   f"{integ:.4f} s inside the integrator, {total - integ:.4f} s recording + Python")
             print(f"{solver:8s} surrogate cycle split: Kriging {kriging * 1e3:.2f} ms, dynamics (rhs without "
                   f"contact, {r.settings['n_rhs_calls']} calls) {dyn * 1e3:.2f} ms, Radau arithmetic "
-                  f"{(integ - kriging - dyn) * 1e3:.2f} ms, output recording + Python {(total - integ) * 1e3:.2f} ms "
-                  f"(last run's integrator and total; the Kriging and dynamics timed apart, best of rounds)")
+                  f"{(integ - kriging - dyn) * 1e3:.2f} ms, output recording + Python {(r.cpu_s - integ) * 1e3:.2f} ms "
+                  f"(of the last run, {r.cpu_s * 1e3:.2f} ms; the Kriging and dynamics timed apart, best of rounds)")
 
 
 def main() -> None:
