@@ -99,9 +99,8 @@ class RefineSettings:
     figures against their baselines - the RMSE and largest error of every pose and load column
     (:func:`kneesim.surrogate.targets.figure_ratios`) below this fraction of its bound (1: met) -
     before stopping, and keep the round lowest in both tests together: the EF check at 100
-    states can pass while a hypersensitive design's run still misses a figure (the
-    ultracongruent insert: check RMSE 0.17 of the stop test, Tx maximum 1.18 of its bound;
-    docs/surrogate.md, "Refinement"). The figures are then no longer out of sample (the
+    states can pass while a hypersensitive design's run still misses a figure
+    (docs/surrogate.md, "The figures in the stop test"). The figures are then no longer out of sample (the
     baseline's own states are training points already); the EF check at the final model's own
     states stays the independent one. None: the EF check alone."""
 
