@@ -11,6 +11,7 @@ kneesim`` itself loads none of numpy, scipy or numba.
 
 from pathlib import Path as _Path
 
+from kneesim import _jit_vectors
 from kneesim._numba_cache import invalidate_stale_caches as _invalidate_stale_caches
 
 __version__ = "0.1.0"
@@ -65,3 +66,6 @@ def __dir__():
 # Before any module compiles: numba's caches do not notice edits to the modules a cached function
 # calls into (see kneesim._numba_cache).
 _invalidate_stale_caches(_Path(__file__).resolve().parent)
+# Before any module declares a compiled function: 512-bit vectors on AVX-512 CPUs (why, and how
+# to opt out: kneesim._jit_vectors).
+_jit_vectors.configure()

@@ -13,7 +13,9 @@ def package_versions() -> dict:
     """Versions of kneesim, Python and :data:`VERSION_PACKAGES` (``"not installed"`` if absent)."""
     from kneesim import __version__
 
-    out = {"kneesim": __version__, "python": platform.python_version()}
+    from kneesim._jit_vectors import vector_setting
+
+    out = {"kneesim": __version__, "python": platform.python_version(), "jit_vectors": vector_setting()}
     for name in VERSION_PACKAGES:
         try:
             out[name] = metadata.version(name)
