@@ -8,9 +8,10 @@ Usage:
 ``--model`` is a surrogate built by ``kneesim reproduce`` or ``kneesim build-surrogate``; the EF
 model is rebuilt from the contact recipe recorded in it, so a model of a real implant (e.g. the
 DM pair, built with ``--axes=-x,+y,-z --units m --seat``) benchmarks that implant: give
-``--model`` once per implant. Prints, per model and solver, the median CPU seconds of each
+``--model`` once per implant. Prints, per model and solver, the CPU seconds of each
 simulation (integration and output recording; one-time JIT/cache set-up and the static start
-reported separately), contact evaluations, steps, and the ratio; for the compiled solver
+reported separately) as ``kneesim reproduce`` reports them (``kneesim.study.timing``: the best
+of ``--repeats`` rounds in which the two models take turns), contact evaluations, steps, and the ratio; for the compiled solver
 (radau5) also the surrogate's cost per contact evaluation, split into the Kriging pipeline
 (``surrogate_loads_packed`` timed directly in a compiled loop over the poses of the
 surrogate run, best of several rounds, times the run's evaluations) and the rest
@@ -108,14 +109,17 @@ def bench_model(path: Path, solvers, repeats: int) -> None:
     implant = "built-in" if spec.implant.kind == "builtin" else Path(spec.implant.femoral).name
     sharing = surrogate.meta.get("build_settings", {}).get("kernel_sharing", "none")
     print(f"\n# {path} ({implant}; kernel_sharing {sharing})")
-    print(f"{'solver':8s} {'model':10s} {'cpu s (median)':>15s} {'setup s':>8s} {'static s':>9s} "
+    print(f"{'solver':8s} {'model':10s} {'cpu s (best)':>15s} {'setup s':>8s} {'static s':>9s} "
           f"{'contact evals':>14s} {'steps':>6s}")
+    from kneesim.study.timing import simulation_cpu
+
     for solver in solvers:
-        med, last = {}, {}
-        for name, model in (("EF", ef), ("surrogate", surrogate)):
-            runs = [simulate(model, solver=solver, progress=False) for _ in range(repeats)]
-            med[name] = statistics.median(r.cpu_s for r in runs)
-            r = last[name] = runs[-1]
+        models = {"EF": ef, "surrogate": surrogate}
+        timing = simulation_cpu(models, {"solver": solver}, rounds=repeats)
+        med = {name: t["best"] for name, t in timing.items()}
+        last = {}
+        for name, model in models.items():
+            r = last[name] = simulate(model, solver=solver, progress=False)  # its counters and settings
             print(f"{solver:8s} {name:10s} {med[name]:15.4f} {r.settings['setup_cpu_s']:8.3f} "
                   f"{r.settings['equilibrium_cpu_s']:9.4f} {r.rhs_evaluations:14d} {r.settings['n_steps']:6d}")
         print(f"{solver:8s} speed-up EF / surrogate = {med['EF'] / med['surrogate']:.1f}x (seed: 51x)")

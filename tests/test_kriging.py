@@ -334,6 +334,29 @@ def test_optimised_fit_beats_fixed_theta_in_likelihood():
         assert fitted.neg_log_likelihood_ <= fixed.neg_log_likelihood_ + 1e-9
 
 
+@pytest.mark.parametrize("correlation", ["gaussian", "matern52"])
+def test_warm_start_from_a_subset_fit_reaches_the_cold_optimum_in_fewer_evaluations(correlation):
+    """A refit on more data started at the previous fit's length scales (one start) finds the
+    optimum of the build's cold multi-start fit, with fewer likelihood evaluations."""
+    x = sample(140, 21)
+    y = smooth(x)
+    box = (LOWER, UPPER)
+    previous = Kriging(trend=1, correlation=correlation, n_starts=3, bounds=box).fit(x[:100], y[:100])
+    cold = Kriging(trend=1, correlation=correlation, n_starts=3, bounds=box).fit(x, y)
+    warm = Kriging(trend=1, correlation=correlation, n_starts=1, bounds=box, theta_start=previous.theta_).fit(x, y)
+    assert warm.neg_log_likelihood_ <= cold.neg_log_likelihood_ + 1e-2  # L-BFGS-B tolerance
+    np.testing.assert_allclose(warm.theta_, cold.theta_, rtol=2e-2)
+    assert warm.n_evaluations_ < cold.n_evaluations_ / 2
+    # and the start is where it says: from the optimum itself, L-BFGS-B stops at once
+    again = Kriging(trend=1, correlation=correlation, n_starts=1, bounds=box, theta_start=cold.theta_).fit(x, y)
+    np.testing.assert_allclose(again.theta_, cold.theta_, rtol=1e-3)
+    assert again.n_evaluations_ < warm.n_evaluations_
+    with pytest.raises(ValueError, match="theta_start must be positive"):
+        Kriging(theta_start=[1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match="theta_start must have 3 entries"):
+        Kriging(theta_start=[1.0, 1.0]).fit(x, y)
+
+
 @pytest.mark.parametrize(
     "x_change, y_change, match",
     [

@@ -109,6 +109,21 @@ def test_refit_interpolates_the_added_states_and_the_check_sees_it(built, refit)
     assert refined.sd_noise["Tx"] == 3.0 and refined.sd_noise["Fy"] == 0.0
 
 
+def test_an_optimising_refit_starts_at_the_previous_length_scales_in_the_new_box():
+    from kneesim.surrogate.refine import _warm_start
+
+    x = np.random.default_rng(5).random((30, 2)) * [2.0, 4.0]
+    m = Kriging(trend=0, n_starts=1, theta_bounds=(1e-2, 10.0)).fit(x, np.sin(x[:, 0]) + x[:, 1])
+    box = (m.lower_ - [0.0, 1.0], m.upper_ + [0.0, 1.0])  # the second input's range grew
+    kw = _warm_start(m, box, RefineSettings())
+    physical = m.theta_ * (m.upper_ - m.lower_)
+    np.testing.assert_allclose(kw["theta_start"] * (box[1] - box[0]), physical)
+    assert kw["n_starts"] == 1 and kw["nugget"] == m.nugget
+    assert _warm_start(m, box, RefineSettings(refit_starts=None)) == {}  # cold: the build's starts
+    far = _warm_start(m, (m.lower_, m.lower_ + 1e-6 * (m.upper_ - m.lower_)), RefineSettings(refit_starts=2))
+    assert np.all(far["theta_start"] <= 10.0) and far["n_starts"] == 2  # clipped into theta_bounds
+
+
 def test_ef_check_statistics_are_those_of_its_arrays(built):
     baseline, model, _, _ = built
     rng = np.random.default_rng(4)
@@ -125,7 +140,8 @@ def test_ef_check_statistics_are_those_of_its_arrays(built):
 
 def test_bad_refine_settings_are_refused():
     for bad in ({"rounds": -1}, {"samples_per_run": 1}, {"tolerance": 0.0}, {"refit": "sometimes"},
-                {"baseline_states": 2.5}, {"fallback_points": -1}, {"fallback_tolerance": 0.0}, {"fallback_above": -1.0}):
+                {"baseline_states": 2.5}, {"fallback_points": -1}, {"fallback_tolerance": 0.0}, {"fallback_above": -1.0},
+                {"refit_starts": 0}, {"refit_starts": 1.5}):
         with pytest.raises(ValueError, match="RefineSettings"):
             RefineSettings(**bad)
     with pytest.raises(ValueError, match="method"):

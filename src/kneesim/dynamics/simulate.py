@@ -10,9 +10,12 @@ compiled right-hand side (kneesim.dynamics.compiled), for every contact model. A
 *compiled-capable* contact model (its ``compiled_contact()`` returns a numba evaluator and its
 packed data, :class:`kneesim.contact.base.ContactModel`: e.g. the Kriging surrogate) runs
 entirely compiled; any other model (EF) is called back from the compiled integrator for its
-loads only. The run is split into a few
-chunks (``_CHUNKS_PER_CYCLE``) between which Python updates the progress bar and checks the
-output samples for divergence.
+loads only. The run is split into chunks between which Python updates the progress bar, checks
+the output samples for divergence and sees Ctrl-C: the first a tenth of a cycle, each later one
+as long as ~``_CHUNK_CPU_S`` of CPU at the speed so far (a fast surrogate run is then two
+chunks, not ten: each chunk's Python was ~0.1 ms of a ~11 ms cycle; an EF run still ~10 a
+cycle). Chunks do not cut steps (the integrator steps past a chunk's end), so the results do
+not depend on them.
 
 scipy's ``"Radau"``, ``"BDF"`` and ``"LSODA"`` remain available: their ``OdeSolver`` classes are
 stepped by hand (rather than through ``solve_ivp``) so that every accepted step can be checked
@@ -62,7 +65,8 @@ from kneesim.dynamics.system import (  # noqa: F401 - also old import paths
 
 SOLVERS = {"BDF": integrate.BDF, "Radau": integrate.Radau, "LSODA": integrate.LSODA}
 ALL_SOLVERS = ("radau5", *SOLVERS)
-_CHUNKS_PER_CYCLE = 10  # radau5: Python checks (progress, divergence) between chunks
+_FIRST_CHUNK_CYCLES = 0.1  # radau5: the first chunk's length (cycles), then chunks of ~_CHUNK_CPU_S
+_CHUNK_CPU_S = 0.2
 JACOBIANS = ("contact", "fd")
 
 
@@ -158,8 +162,9 @@ class _Radau5Run:
     def contact_evaluations(self) -> int:
         return self.counts()["contact_evaluations"]
 
-    def run(self, t_out, record, bar, n_chunks, record_block=None):
-        """Integrate to the end in ``n_chunks`` chunks, calling ``record(t, y)`` for every
+    def run(self, t_out, record, bar, first_chunk_s, record_block=None):
+        """Integrate to the end in chunks (module docstring: the first ``first_chunk_s`` long,
+        in simulated s), calling ``record(t, y)`` for every
         output sample after t = 0 as it is computed; for a compiled contact model the rows'
         poses, loads and applied inputs are computed in compiled code per chunk and handed over
         a chunk at a time: ``record_block(ts (k,), ys (k, 10), (poses (k, 6), loads (k, 6),
@@ -171,9 +176,13 @@ class _Radau5Run:
         st = self.state
         k_rec = 1  # t_out[0] = 0 is recorded by the caller
         st.iwork[radau.I_NOUT] = 1
-        for k in range(1, n_chunks + 1):
+        t_start, cpu_start = st.t, time.process_time()
+        while True:
             t_prev = st.t
-            t_stop = t_end if k == n_chunks else t_end * k / n_chunks
+            cpu_so_far = time.process_time() - cpu_start
+            span = first_chunk_s if t_prev <= t_start or cpu_so_far <= 0.0 else \
+                (t_prev - t_start) / cpu_so_far * _CHUNK_CPU_S
+            t_stop = min(t_end, t_prev + span)
             c0 = time.process_time()
             self.status = radau.integrate(self.rhs, self.data, st, t_stop, t_end, rtol, atol,
                                           max_step, self.fd_min, self.ybound, t_out, y_out,
@@ -211,6 +220,29 @@ class _Radau5Run:
         out = np.empty(6)
         self._compiled.profile_inputs(t, self.data, out)
         return math.degrees(out[0])
+
+
+class _NoBar:
+    """The progress bar of a run without one (a disabled tqdm still costs ~0.15 ms to make: a
+    visible share of a ~11 ms surrogate cycle)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def update(self, n):
+        pass
+
+
+def _progress_bar(t_end: float, progress: bool):
+    if not progress:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=t_end, unit="s", desc="simulate",
+                bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s simulated [{elapsed}<{remaining}]")
 
 
 def simulate(
@@ -396,16 +428,13 @@ def simulate(
         _, f_ax, f_ap, t_ie = profile.at(t)
         return pose, L, (f_ax, f_ap, t_ie), parts
 
-    from tqdm import tqdm
-
     n_steps = 0
-    with tqdm(total=t_end, unit="s", desc="simulate", disable=not progress,
-              bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s simulated [{elapsed}<{remaining}]") as bar:
+    with _progress_bar(t_end, progress) as bar:
         try:
             record(0.0, y0)
             k_next = 1
             if solver == "radau5":
-                run.run(t_out, record, bar, cycles * _CHUNKS_PER_CYCLE, record_block)
+                run.run(t_out, record, bar, period * _FIRST_CHUNK_CYCLES, record_block)
                 k_next = t_out.size
             while k_next < t_out.size:
                 t_prev = ode.t

@@ -22,11 +22,12 @@ from kneesim.dynamics.compare import compare
 from kneesim.study.error_estimate import surrogate_ef_check, write_ef_check
 from kneesim.study.figure import plot_figure1
 from kneesim.study.report import write_report_json, write_report_md
+from kneesim.study.timing import simulation_cpu
 from kneesim.surrogate.targets import LOAD_NAMES
 from kneesim.versions import package_versions
 
 STAGES = ("ef_simulation", "surrogate_build", "surrogate_simulation")
-TIMING_REPEATS = 3
+TIMING_ROUNDS = 3  # rounds of kneesim.study.timing.simulation_cpu
 
 
 @dataclass(frozen=True)
@@ -161,20 +162,6 @@ def _simulation_run_kwargs(settings: StudySettings) -> dict:
                 cycles=settings.cycles, **settings.simulation)
 
 
-def repeated_cpu(models: dict, run: dict, repeats: int = TIMING_REPEATS) -> dict:
-    """Median CPU seconds (integration + output recording) of one simulation with each of
-    ``models`` {name: ContactModel}, each timed over ``repeats`` runs in a row - as a sensitivity
-    or optimisation study runs many simulations with one model - after the stages, so that both
-    are timed in the same state of the machine (why: docs/performance.md). The simulations
-    are deterministic; only their time is taken. ``run``: keyword arguments of :func:`kneesim.dynamics.simulate.simulate`
-    (:func:`_simulation_run_kwargs`). Returns {name: {"median": s, "runs": [s, ...]}}."""
-    from kneesim.dynamics.simulate import simulate
-
-    runs = {name: [simulate(model, progress=False, **run).cpu_s for _ in range(repeats)]
-            for name, model in models.items()}
-    return {name: {"median": float(np.median(v)), "runs": v} for name, v in runs.items()}
-
-
 def reproduce(
     out_dir: Path,
     settings: StudySettings = StudySettings(),
@@ -249,12 +236,12 @@ def reproduce(
     timed = {"ef_simulation": ef_model, **({"surrogate_simulation": surrogate} if complete else {})}
     if fallback is not None and fb_result.status == "ok":
         timed["fallback_simulation"] = fallback
-    _log(f"timing the {' and the '.join(n.replace('_', ' ') for n in timed)} ({TIMING_REPEATS} runs each)",
+    _log(f"timing the {' and the '.join(n.replace('_', ' ') for n in timed)} ({TIMING_ROUNDS} rounds, in turns)",
          progress)
-    timing = repeated_cpu(timed, run)
+    timing = simulation_cpu(timed, run, rounds=TIMING_ROUNDS)
     cpu = {
-        "ef_simulation": timing["ef_simulation"]["median"],
-        "surrogate_simulation": (timing["surrogate_simulation"]["median"] if complete
+        "ef_simulation": timing["ef_simulation"]["best"],
+        "surrogate_simulation": (timing["surrogate_simulation"]["best"] if complete
                                  else float(sur_summary["cpu_s"])),
         "surrogate_build": float(build_report.get("build_s", float("nan"))),
     }
@@ -277,9 +264,11 @@ def reproduce(
                                  "complete": complete},
         "cpu_s": cpu,
         "speedup": speedup,
-        "cpu_timing": {"method": f"median of {TIMING_REPEATS} runs in a row per model, after the stages; "
-                                 "integration + output recording (JIT set-up and static start excluded)",
+        "cpu_timing": {"method": f"best of {TIMING_ROUNDS} rounds in which each model in turn runs a block of "
+                                 "simulations (~0.25 s; kneesim.study.timing), after the stages; integration + "
+                                 "output recording (JIT set-up and static start excluded)",
                        "runs_s": {k: v["runs"] for k, v in timing.items()},
+                       "median_s": {k: v["median"] for k, v in timing.items()},
                        "stage_runs_s": {"ef_simulation": float(ef_summary["cpu_s"]),
                                         "surrogate_simulation": float(sur_summary["cpu_s"])}},
         "rhs_evaluations": {"ef_simulation": ef_summary.get("rhs_evaluations"),
@@ -353,7 +342,7 @@ def _fallback_summary(ef_result, fb_result, fb_summary: dict, timing: dict, cpu:
     why), its CPU time and speed-up, and its errors against the EF run with the seed verdicts."""
     complete = fb_result.status == "ok"
     stats = (fb_summary.get("settings") or {}).get("contact_model_statistics") or {}
-    fb_cpu = timing["fallback_simulation"]["median"] if complete else float(fb_summary["cpu_s"])
+    fb_cpu = timing["fallback_simulation"]["best"] if complete else float(fb_summary["cpu_s"])
     speedup = cpu["ef_simulation"] / max(fb_cpu, 1e-12) if complete else None
     errors = compare(ef_result, fb_result)
     verdicts = check_against_seed(errors, speedup, complete)

@@ -304,6 +304,11 @@ class Kriging:
         that estimate, used as it is.
     theta_bounds : (min, max) length scale in unit-box units for the optimisation.
     theta : (d,) fixed length scales: no optimisation (used for comparisons and LOO checks).
+    theta_start : (d,) length scales (unit-box units) where the optimisation's start 0 sits,
+        instead of the best isotropic theta (whose 1-D search is then skipped); with
+        ``noise_bounds``, ``nugget`` is the start's noise level. For a refit on more data of
+        the same function, a previous fit's optimum (warm start: it is near the new one, and
+        a few L-BFGS-B iterations reach it). None: the isotropic search.
     bounds : optional (lower (d,), upper (d,)) input box in input units; default: the training
         data's min/max per column.
     maxiter : L-BFGS-B iteration limit per start.
@@ -342,6 +347,7 @@ class Kriging:
         theta=None,
         bounds=None,
         maxiter: int = 100,
+        theta_start=None,
         extrapolation: str = "linear",
         continuation=None,
         blas_threads: int | None = 1,
@@ -370,6 +376,9 @@ class Kriging:
         self.noise_bounds = noise_bounds
         self.theta_bounds = (lo, hi)
         self.theta = None if theta is None else np.asarray(theta, dtype=np.float64)
+        self.theta_start = None if theta_start is None else np.asarray(theta_start, dtype=np.float64)
+        if self.theta_start is not None and (self.theta_start.ndim != 1 or np.any(~(self.theta_start > 0))):
+            raise ValueError(f"Kriging: theta_start must be positive length scales (d,), got {theta_start!r}")
         self.bounds = bounds
         if extrapolation not in EXTRAPOLATIONS:
             raise ValueError(f"Kriging: extrapolation must be one of {EXTRAPOLATIONS}, got {extrapolation!r}")
@@ -507,7 +516,7 @@ class Kriging:
 
     def _optimise(self, code, dist_pow, f, ys, d) -> tuple[np.ndarray, float]:
         """(theta (d,), nugget) by multi-start L-BFGS-B in log(theta) (and log(nugget) with
-        ``noise_bounds``). Start 0 is the best isotropic theta (a bounded 1-D search, no
+        ``noise_bounds``). Start 0 is ``theta_start`` if given, else the best isotropic theta (a bounded 1-D search, no
         gradients; with noise, the best of three nugget levels); the other starts perturb it
         log-normally (sd 0.7, seeded). Starting near the isotropic optimum keeps L-BFGS-B away
         from the flat plateau at small theta (R ~ I), where independent random starts were seen
@@ -525,6 +534,12 @@ class Kriging:
             levels = [None]
         objective = _Objective(code, dist_pow, f, ys, self.nugget, noise)
         best_iso = None
+        if self.theta_start is not None:
+            if self.theta_start.shape != (d,):
+                raise ValueError(f"Kriging: theta_start must have {d} entries, got {self.theta_start.shape}")
+            tail = [math.log(min(max(self.nugget, self.noise_bounds[0]), self.noise_bounds[1]))] if noise else []
+            best_iso = (None, np.concatenate([np.log(self.theta_start), tail]))
+            levels = []
         for level in levels:
             tail = [] if level is None else [level]
             iso = scipy.optimize.minimize_scalar(

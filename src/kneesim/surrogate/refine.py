@@ -86,7 +86,12 @@ class RefineSettings:
     inverse-model input). state_margin: states with an input (Fy, Tx, xt, zt, yr, zr) or output
     (Fx, Fz, Ty, Tz, yt, xr) more than this fraction of its baseline range outside that range
     are not added (a run that diverged: its far states would only stretch the models' boxes).
-    refit: "fixed" (length scales kept, in physical units) or "optimise". fallback_points: per
+    refit: "fixed" (length scales kept, in physical units) or "optimise". refit_starts: with
+    "optimise", the L-BFGS-B starts of each refit, the first at the previous fit's length scales
+    in the new box (warm start: adding a round's ~100 points moves the likelihood's optimum
+    little, and from there a few iterations reach it - on DM's 1860 points the same optimum to
+    3 digits as the build's 4 cold starts, in a quarter of the time; docs/surrogate.md); None:
+    the build's ``n_starts`` from the isotropic search, as the first fit. fallback_points: per
     round, also simulate each run with the EF fallback (:class:`kneesim.surrogate.fallback.FallbackContactModel`
     at ``fallback_tolerance``) and add up to this many of the states where it fell back, spread
     by farthest-point selection (their EF loads come with the run): where the model's own
@@ -115,6 +120,7 @@ class RefineSettings:
     min_axial_n: float = 5.0
     state_margin: float = 0.5
     refit: str = "optimise"
+    refit_starts: int | None = 1
     fallback_points: int = 100
     fallback_tolerance: float = 1.0
     fallback_above: float = 10.0
@@ -145,6 +151,8 @@ class RefineSettings:
             raise ValueError(f"RefineSettings: fallback_tolerance must be > 0, got {self.fallback_tolerance!r}")
         if self.figure_tolerance is not None and not (np.isfinite(self.figure_tolerance) and self.figure_tolerance > 0):
             raise ValueError(f"RefineSettings: figure_tolerance must be > 0 or None, got {self.figure_tolerance!r}")
+        if self.refit_starts is not None and (int(self.refit_starts) != self.refit_starts or self.refit_starts < 1):
+            raise ValueError(f"RefineSettings: refit_starts must be an integer >= 1 or None, got {self.refit_starts!r}")
         if self.refit not in REFITS:
             raise ValueError(f"RefineSettings: refit must be one of {REFITS}, got {self.refit!r}")
 
@@ -320,6 +328,24 @@ def _group_task(X, Y, options: dict, shared: dict) -> list:
     return [m.to_dict() for m in models]
 
 
+def _theta_in_box(model, bounds) -> np.ndarray:
+    """``model``'s length scales (unit-box units of its own box) in the unit box of ``bounds``
+    (lower (d,), upper (d,) input units): the same physical length scales."""
+    lower, upper = bounds
+    return model.theta_ * (model.upper_ - model.lower_) / (np.asarray(upper) - np.asarray(lower))
+
+
+def _warm_start(model, bounds, settings: RefineSettings) -> dict:
+    """Kriging keywords of an "optimise" refit started at ``model``'s optimum (RefineSettings:
+    refit_starts); {} when refit_starts is None. The length scales are clipped into
+    theta_bounds (a box that grew can put an old scale past them)."""
+    if settings.refit_starts is None:
+        return {}
+    lo, hi = model.theta_bounds
+    return {"theta_start": np.clip(_theta_in_box(model, bounds), lo, hi), "n_starts": int(settings.refit_starts),
+            "nugget": model.nugget_used_ if model.noise_bounds is not None else model.nugget}
+
+
 def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor, chosen: dict) -> dict:
     """{name: Kriging} refitted on ``jobs`` {name: (X, y, options)} with each ``old`` model's
     trend and correlation (and, for refit "fixed", its physical length scales). Outputs the
@@ -343,6 +369,7 @@ def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor
                   "trends": sorted({old[n].trend for n in g} | {int(chosen[g[0]].get("shared_trend", old[g[0]].trend))}),
                   "continuations": [jobs[n][2].get("continuation") for n in g],
                   "lead": chosen[g[0]].get("shared_lead")}
+        options.update(_warm_start(old[g[0]], options["bounds"], settings))
         group_tasks[g] = (X, Y, options, shared)
     tasks = {}
     for name, (X, y, options) in jobs.items():
@@ -350,9 +377,10 @@ def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor
             continue
         o = {"trend": old[name].trend, "correlation": old[name].correlation, **kw, **options}
         if settings.refit == "fixed":  # the same physical length scales in the new box
-            lower, upper = options["bounds"]
-            o["theta"] = old[name].theta_ * (old[name].upper_ - old[name].lower_) / (np.asarray(upper) - np.asarray(lower))
+            o["theta"] = _theta_in_box(old[name], options["bounds"])
             o["nugget"] = old[name].nugget_used_  # and its noise estimate, if it has one
+        else:
+            o.update(_warm_start(old[name], options["bounds"], settings))
         tasks[name] = (X, y, o)
     if executor is None:
         out = {name: Kriging.from_dict(_fit_task(*t)) for name, t in tasks.items()}
@@ -509,7 +537,10 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     stop_reason = "rounds exhausted" if settings.rounds else "no refinement asked"
     use_figures = settings.figure_tolerance is not None and len(baselines) > 0 and len(baselines) == len(runs)
     for k in range(settings.rounds + 1):
+        clock = time.perf_counter()
         results, notes = _simulate_runs(model, runs, progress)
+        times = {"simulate": time.perf_counter() - clock}
+        clock = time.perf_counter()
         poses = _state_poses(results, settings.samples_per_run)
         if k < len(done) and done[k]["poses"].shape == poses.shape and np.array_equal(done[k]["poses"], poses):
             ef = done[k]["ef"]  # resumed: the same states as before
@@ -521,7 +552,8 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         sd_raw = model.load_sd(poses, sur, calibrated=False) if len(poses) else np.empty((0, 6))
         check = {"poses": poses, "ef": ef, "surrogate": sur, "sd_raw": sd_raw}
         stats = _check_stats({**check, "sd": model.calibrated_sd(sd_raw)})
-        entry = {"round": k, "runs": notes, "n_states": int(len(poses)), "check": stats}
+        times["ef_check"] = time.perf_counter() - clock
+        entry = {"round": k, "runs": notes, "n_states": int(len(poses)), "check": stats, "time_s": times}
         rounds.append(entry)
         score = _score(stats, results)
         met = _met(stats, results, settings)
@@ -550,7 +582,9 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
             stop_reason = "no loaded state to add"
             break
         training = _append(training, new)
+        clock = time.perf_counter()
         model = _refit(model, training, space, settings, kw, _calibration_meta(check), executor)
+        times["refit"] = time.perf_counter() - clock
         bar.update(1)
     bar.close()
     # The round whose model checked best (a refit can make the next run worse: on DM, round 1's
