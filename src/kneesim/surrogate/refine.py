@@ -109,7 +109,7 @@ class RefineSettings:
     baseline's own states are training points already); the EF check at the final model's own
     states stays the independent one. None: the EF check alone."""
 
-    rounds: int = 6
+    rounds: int = 10
     baseline_states: int = 100
     tube_states: int = 60
     tube_per_state: int = 6
