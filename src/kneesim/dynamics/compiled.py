@@ -70,9 +70,10 @@ C_EVALS, C_OUT_OF_BOX, C_FAILED = range(3)
 RS_AP_ANTERIOR, RS_AP_POSTERIOR, RS_AP_BAND, RS_IE, RS_IE_BAND = range(5)  # restraint block
 PR_PERIOD, PR_N_KNOTS, PR_KNOTS = range(3)  # profile block: knots from PR_KNOTS, then coef
 CA_VALID, CA_T, CA_POSE, CA_LOADS, CACHE_LEN = 0, 1, 2, 8, 14  # load cache block
-# scratch block: profile inputs (6), pose (6), contact loads (6), applied (3), forcing (5)
-S_INPUTS, S_POSE, S_LOADS, S_APPLIED, S_FORCING = 0, 6, 12, 18, 21
-SCRATCH_LEN = 26
+# scratch block: profile inputs (6), pose (6), contact loads (6), applied (3), forcing (5),
+# mass matrix (5 x 5), its LU pivots (5, int64 bits): nothing is allocated per right-hand side
+S_INPUTS, S_POSE, S_LOADS, S_APPLIED, S_FORCING, S_MASS, S_PIVOTS = 0, 6, 12, 18, 21, 26, 51
+SCRATCH_LEN = 56
 
 _mass_matrix_into = njit(cache=True, _nrt=False)(eom.mass_matrix_into)
 _forcing_into = njit(cache=True, _nrt=False)(eom.forcing_into)
@@ -253,11 +254,11 @@ def accelerations_from_applied(inp, y, loads, applied, data, dy):
     u = y[5:]
     o = int(data[H_PARAMS])
     p = data[o:o + 20]
-    M = np.empty((5, 5))
+    M = scratch(data, S_MASS, 25).reshape((5, 5))
     f = scratch(data, S_FORCING, 5)
     _mass_matrix_into(q, inp[0], p, M)
     forcing_from_applied(inp, y, loads, applied, data, f)
-    piv = np.empty(5, dtype=np.int64)
+    piv = scratch(data, S_PIVOTS, 5).view(np.int64)  # scratch floats holding the pivots' bits
     lu_factor(M, piv)  # M is symmetric positive definite: never singular
     lu_solve(M, piv, f)
     for k in range(5):
