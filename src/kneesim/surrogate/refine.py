@@ -46,7 +46,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -91,7 +91,10 @@ class RefineSettings:
     in the new box (warm start: adding a round's ~100 points moves the likelihood's optimum
     little, and from there a few iterations reach it - on DM's 1860 points the same optimum to
     3 digits as the build's 4 cold starts, in a quarter of the time; docs/surrogate.md); None:
-    the build's ``n_starts`` from the isotropic search, as the first fit. fallback_points: per
+    the build's ``n_starts`` from the isotropic search, as the first fit. The refit that adds
+    the baseline states and the tube (the training set grows several-fold, and gathers near the
+    trajectory) is always cold: warm-started from the initial fit it kept a worse optimum
+    (flat: its first run 5.9x a bound instead of 0.21; DM then ran out of rounds). fallback_points: per
     round, also simulate each run with the EF fallback (:class:`kneesim.surrogate.fallback.FallbackContactModel`
     at ``fallback_tolerance``) and add up to this many of the states where it fell back, spread
     by farthest-point selection (their EF loads come with the run): where the model's own
@@ -109,7 +112,7 @@ class RefineSettings:
     baseline's own states are training points already); the EF check at the final model's own
     states stays the independent one. None: the EF check alone."""
 
-    rounds: int = 10
+    rounds: int = 6
     baseline_states: int = 100
     tube_states: int = 60
     tube_per_state: int = 6
@@ -530,8 +533,8 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         n0 = len(training["poses"])
         training = _append(training, _new_points(tube, settings, space))
         n_tube = int(len(training["poses"]) - n0)
-    if n_base or n_tube:
-        model = _refit(model, training, space, settings, kw, {}, executor)
+    if n_base or n_tube:  # the data grows several-fold and gathers near the trajectory: a cold refit
+        model = _refit(model, training, space, replace(settings, refit_starts=None), kw, {}, executor)
     bar = tqdm(total=settings.rounds, desc="refinement (surrogate runs, EF checks)", disable=not progress,
                unit="round")
     stop_reason = "rounds exhausted" if settings.rounds else "no refinement asked"
