@@ -94,7 +94,9 @@ class RefineSettings:
     the build's ``n_starts`` from the isotropic search, as the first fit. The refit that adds
     the baseline states and the tube (the training set grows several-fold, and gathers near the
     trajectory) is always cold: warm-started from the initial fit it kept a worse optimum
-    (flat: its first run 5.9x a bound instead of 0.21; DM then ran out of rounds). fallback_points: per
+    (flat: its first run 5.9x a bound instead of 0.21; DM then ran out of rounds); so is a
+    refit after a round whose run did not finish (warm from that model's length scales, DM's
+    rounds after its diverged round 2 stayed 5-17x a bound; cold, as before, round 3 met all). fallback_points: per
     round, also simulate each run with the EF fallback (:class:`kneesim.surrogate.fallback.FallbackContactModel`
     at ``fallback_tolerance``) and add up to this many of the states where it fell back, spread
     by farthest-point selection (their EF loads come with the run): where the model's own
@@ -586,7 +588,12 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
             break
         training = _append(training, new)
         clock = time.perf_counter()
-        model = _refit(model, training, space, settings, kw, _calibration_meta(check), executor)
+        # warm only from a model whose runs finished: one whose run diverged came from length
+        # scales that are suspect, and a refit started there stayed near them (DM, session 11)
+        finished = all(r is not None and r.status == "ok" for r in results)
+        model = _refit(model, training, space, settings if finished else replace(settings, refit_starts=None),
+                       kw, _calibration_meta(check), executor)
+        times["refit_warm"] = bool(finished and settings.refit_starts is not None)
         times["refit"] = time.perf_counter() - clock
         bar.update(1)
     bar.close()
