@@ -593,7 +593,7 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         finished = all(r is not None and r.status == "ok" for r in results)
         model = _refit(model, training, space, settings if finished else replace(settings, refit_starts=None),
                        kw, _calibration_meta(check), executor)
-        times["refit_warm"] = bool(finished and settings.refit_starts is not None)
+        entry["refit_warm"] = bool(finished and settings.refit_starts is not None)
         times["refit"] = time.perf_counter() - clock
         bar.update(1)
     bar.close()
