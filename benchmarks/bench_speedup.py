@@ -25,7 +25,6 @@ with Python between chunks (the run's CPU outside the integrator).
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 from pathlib import Path
 
@@ -116,18 +115,18 @@ def bench_model(path: Path, solvers, repeats: int) -> None:
     for solver in solvers:
         models = {"EF": ef, "surrogate": surrogate}
         timing = simulation_cpu(models, {"solver": solver}, rounds=repeats)
-        med = {name: t["best"] for name, t in timing.items()}
+        best = {name: t["best"] for name, t in timing.items()}
         last = {}
         for name, model in models.items():
             r = last[name] = simulate(model, solver=solver, progress=False)  # its counters and settings
-            print(f"{solver:8s} {name:10s} {med[name]:15.4f} {r.settings['setup_cpu_s']:8.3f} "
+            print(f"{solver:8s} {name:10s} {best[name]:15.4f} {r.settings['setup_cpu_s']:8.3f} "
                   f"{r.settings['equilibrium_cpu_s']:9.4f} {r.rhs_evaluations:14d} {r.settings['n_steps']:6d}")
-        print(f"{solver:8s} speed-up EF / surrogate = {med['EF'] / med['surrogate']:.1f}x (seed: 51x)")
+        print(f"{solver:8s} speed-up EF / surrogate = {best['EF'] / best['surrogate']:.1f}x (seed: 51x)")
         if solver == "radau5":
             r = last["surrogate"]
             evals = r.rhs_evaluations
             call = kriging_call_s(surrogate, r.pose)
-            total = med["surrogate"]
+            total = best["surrogate"]
             integ = r.settings.get("integrator_cpu_s", float("nan"))
             dyn = dynamics_call_s(surrogate, r.settings["initial_machine_state"]) * r.settings["n_rhs_calls"]
             kriging = call * evals

@@ -57,8 +57,8 @@ def _codegen_built() -> bool:
 
 def configure(environ=os.environ) -> str:
     """Apply the setting described in the module docstring (once per process; ``environ`` is
-    the environment to read and write). Returns what holds: ``"512"`` (set here), ``"user"``
-    (the user's NUMBA_CPU_FEATURES / NUMBA_CPU_NAME), ``"256"`` (opted out, no AVX-512, or numba
+    the environment to read and write). Returns what holds: ``"512"`` (set here, or already in
+    the user's NUMBA_CPU_FEATURES), ``"user"`` (another NUMBA_CPU_FEATURES / NUMBA_CPU_NAME), ``"256"`` (opted out, no AVX-512, or numba
     already compiling with its default)."""
     if environ.get("NUMBA_CPU_FEATURES") or environ.get("NUMBA_CPU_NAME"):
         return "512" if _NO_PREFERENCE in environ.get("NUMBA_CPU_FEATURES", "") else "user"

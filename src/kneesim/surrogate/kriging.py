@@ -533,23 +533,23 @@ class Kriging:
         else:
             levels = [None]
         objective = _Objective(code, dist_pow, f, ys, self.nugget, noise)
-        best_iso = None
         if self.theta_start is not None:
             if self.theta_start.shape != (d,):
                 raise ValueError(f"Kriging: theta_start must have {d} entries, got {self.theta_start.shape}")
             tail = [math.log(min(max(self.nugget, self.noise_bounds[0]), self.noise_bounds[1]))] if noise else []
-            best_iso = (None, np.concatenate([np.log(self.theta_start), tail]))
-            levels = []
-        for level in levels:
-            tail = [] if level is None else [level]
-            iso = scipy.optimize.minimize_scalar(
-                lambda t: objective.value(np.array([t] * d + tail)),
-                bounds=(log_lo, log_hi), method="bounded", options={"xatol": 0.05},
-            )
-            if best_iso is None or iso.fun < best_iso[0]:
-                best_iso = (iso.fun, np.array([iso.x] * d + tail))
+            first = np.concatenate([np.log(self.theta_start), tail])
+        else:
+            best_iso = None
+            for level in levels:
+                tail = [] if level is None else [level]
+                iso = scipy.optimize.minimize_scalar(
+                    lambda t: objective.value(np.array([t] * d + tail)),
+                    bounds=(log_lo, log_hi), method="bounded", options={"xatol": 0.05},
+                )
+                if best_iso is None or iso.fun < best_iso[0]:
+                    best_iso = (iso.fun, np.array([iso.x] * d + tail))
+            first = best_iso[1]
         rng = np.random.default_rng(self.seed)
-        first = best_iso[1]
         starts = [first] + [first + rng.normal(0.0, 0.7, len(first)) for _ in range(self.n_starts - 1)]
         lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
         for x0 in starts:
