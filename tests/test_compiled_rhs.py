@@ -125,6 +125,29 @@ def test_rhs_equals_the_numpy_equations(path):
         assert compiled.counts(data)["contact_evaluations"] == 25
 
 
+def test_mass_solve_equals_numpy_on_spd_matrices():
+    """The simulator's LDL^T mass-matrix solve against numpy, on the machine's own mass matrix
+    along the profile and on random SPD matrices up to condition ~1e8."""
+    rng = np.random.default_rng(3)
+    prof, mp = builtin_profile(), MachineParameters()
+    mats = []
+    for t in np.linspace(0.0, prof.period_s, 7):
+        M = np.empty((5, 5))
+        q = rng.normal(scale=[2.0, 2.0, 0.1, 3.0, 0.05])
+        compiled._mass_matrix_into(q, prof.flexion(t)[0], np.asarray(mp.vector(), float), M)
+        mats.append(M)
+    for cond in (1e2, 1e5, 1e8):
+        Q, _ = np.linalg.qr(rng.normal(size=(5, 5)))
+        mats.append(Q @ np.diag(np.geomspace(1.0, cond, 5)) @ Q.T)
+    for M in mats:
+        f = rng.normal(size=5)
+        ref = np.linalg.solve(M, f)
+        x, A = f.copy(), M.copy()
+        compiled.solve_mass(A, x)
+        np.testing.assert_allclose(M @ x, f, rtol=0, atol=1e-12 * np.linalg.cond(M) * np.abs(f).max())
+        np.testing.assert_allclose(x, ref, rtol=1e-12 * np.linalg.cond(M), atol=0)
+
+
 def test_static_residual_equals_the_numpy_forcing_at_rest():
     from kneesim.dynamics.system import _RESIDUAL_SCALE
 

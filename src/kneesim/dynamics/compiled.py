@@ -55,13 +55,15 @@ import functools
 import math
 
 import numpy as np
-from numba import carray, cfunc, njit
+from numba import carray, cfunc, njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from kneesim.contact.base import as_contact_model
 from kneesim.dynamics.generated import eom
-from kneesim.dynamics.radau import RHS_SIG, lu_factor, lu_solve
+from kneesim.dynamics.radau import RHS_SIG
 
-LAYOUT_VERSION = 2.0
+LAYOUT_VERSION = 3.0
 (H_LEN, H_VERSION, H_PARAMS, H_RESTRAINT, H_PROFILE, H_CONTACT, H_CONTACT_LEN, H_CACHE,
  H_COUNT, H_SCRATCH) = range(10)
 HEADER = 16
@@ -71,12 +73,76 @@ RS_AP_ANTERIOR, RS_AP_POSTERIOR, RS_AP_BAND, RS_IE, RS_IE_BAND = range(5)  # res
 PR_PERIOD, PR_N_KNOTS, PR_KNOTS = range(3)  # profile block: knots from PR_KNOTS, then coef
 CA_VALID, CA_T, CA_POSE, CA_LOADS, CACHE_LEN = 0, 1, 2, 8, 14  # load cache block
 # scratch block: profile inputs (6), pose (6), contact loads (6), applied (3), forcing (5),
-# mass matrix (5 x 5), its LU pivots (5, int64 bits): nothing is allocated per right-hand side
-S_INPUTS, S_POSE, S_LOADS, S_APPLIED, S_FORCING, S_MASS, S_PIVOTS = 0, 6, 12, 18, 21, 26, 51
-SCRATCH_LEN = 56
+# mass matrix (5 x 5): nothing is allocated per right-hand side
+S_INPUTS, S_POSE, S_LOADS, S_APPLIED, S_FORCING, S_MASS = 0, 6, 12, 18, 21, 26
+SCRATCH_LEN = 51
 
 _mass_matrix_into = njit(cache=True, _nrt=False)(eom.mass_matrix_into)
 _forcing_into = njit(cache=True, _nrt=False)(eom.forcing_into)
+
+
+@intrinsic
+def _view(typingctx, arr, offset, shape):
+    """C-contiguous view of shape ``shape`` (a tuple of ints) of a 1-D float64 array or a
+    ``float64*`` starting at ``arr[offset]``, with no reference counting (no meminfo): part of
+    the run's data as a matrix without ``reshape``, which calls a C helper on every call (a
+    visible share of a surrogate right-hand side; docs/performance.md), and without ``carray``,
+    which an ``_nrt=False`` function cannot call. For the uncounted right-hand-side chain only;
+    the caller keeps the memory alive and in bounds (not checked)."""
+    pointer = isinstance(arr, types.CPointer) and arr.dtype == types.float64
+    if not ((pointer or (isinstance(arr, types.Array) and arr.ndim == 1 and arr.dtype == types.float64))
+            and isinstance(offset, types.Integer) and isinstance(shape, types.UniTuple)
+            and isinstance(shape.dtype, types.Integer)):
+        return None
+    ndim = shape.count
+    result = types.Array(types.float64, ndim, "C")
+
+    def codegen(context, builder, signature, args):
+        base = args[0] if pointer else context.make_array(signature.args[0])(context, builder, args[0]).data
+        start = context.cast(builder, args[1], signature.args[1], types.intp)
+        dims = [context.cast(builder, builder.extract_value(args[2], k), shape.dtype, types.intp)
+                for k in range(ndim)]
+        itemsize = context.get_constant(types.intp, 8)
+        strides = [itemsize]
+        for k in range(ndim - 1, 0, -1):
+            strides.insert(0, builder.mul(strides[0], dims[k]))
+        view = context.make_array(result)(context, builder)
+        context.populate_array(view, data=builder.gep(base, [start]),
+                               shape=cgutils.pack_array(builder, dims),
+                               strides=cgutils.pack_array(builder, strides),
+                               itemsize=itemsize, meminfo=None)
+        return view._getvalue()
+
+    return result(arr, offset, shape), codegen
+
+
+@njit(cache=True, _nrt=False)
+def solve_mass(M, f):
+    """Solve ``M x = f`` in place in ``f`` (5,) for the symmetric positive definite mass matrix
+    ``M`` (5, 5), whose lower triangle is overwritten by its LDL^T factors (L unit lower, D on the
+    diagonal). Why LDL^T and not a pivoting LU: M is SPD (tests/test_dynamics.py), which needs
+    no pivoting, half the work and no square roots; with the size fixed the loops unroll."""
+    for j in range(5):
+        d = M[j, j]
+        for k in range(j):
+            d -= M[j, k] * M[j, k] * M[k, k]
+        M[j, j] = d
+        inv = 1.0 / d
+        for i in range(j + 1, 5):
+            s = M[i, j]
+            for k in range(j):
+                s -= M[i, k] * M[j, k] * M[k, k]
+            M[i, j] = s * inv
+    for i in range(5):  # L z = f
+        s = f[i]
+        for k in range(i):
+            s -= M[i, k] * f[k]
+        f[i] = s
+    for i in range(4, -1, -1):  # L^T x = D^-1 z
+        s = f[i] / M[i, i]
+        for k in range(i + 1, 5):
+            s -= M[k, i] * f[k]
+        f[i] = s
 
 
 def pack_run(profile, machine, restraint, contact_data=None) -> np.ndarray:
@@ -132,7 +198,7 @@ def profile_inputs(t, data, out):
     nk = int(data[o + PR_N_KNOTS])
     k0 = o + PR_KNOTS
     knots = data[k0:k0 + nk]
-    coef = data[k0 + nk:k0 + nk + (nk - 1) * 16].reshape((nk - 1, 4, 4))
+    coef = _view(data, k0 + nk, (nk - 1, 4, 4))
     p = (t / period) % 1.0 * 100.0
     i = min(np.searchsorted(knots, p, side="right") - 1, nk - 2)
     d = p - knots[i]
@@ -173,7 +239,7 @@ def relative_pose_into(q, theta, pose):
     pose[5] = theta * 180.0 / math.pi
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # inlined: an _nrt=False function cannot return a view
 def scratch(data, offset, n):
     """View (n,) of the scratch block at ``offset`` (one of the ``S_*`` constants)."""
     o = int(data[H_SCRATCH]) + offset
@@ -214,7 +280,16 @@ def cached_loads(data):
     return data[o:o + 6]
 
 
-@njit(cache=True)
+# Reference counting: the right-hand-side chain below (accelerations_*, scratch, the compiled
+# rhs) is compiled with _nrt=False - it allocates nothing and only takes views of the run's
+# data, and numba's incref/decref calls on them were a visible share of a surrogate cycle. A
+# counted caller must not take a view returned by an _nrt=False function (it would decref what
+# was never incref'd): cached_loads, which Python code calls, stays counted, and the compiled
+# rhs uses _cached_loads_view, the same function uncounted.
+_cached_loads_view = njit(cache=True, inline="always")(cached_loads.py_func)
+
+
+@njit(cache=True, _nrt=False)
 def accelerations_core(t, y, loads, data, dy):
     """``dy/dt`` (10,) of the simulator at ``t`` s, state ``y`` (10,), contact ``loads`` (6,),
     into ``dy``: [u, M^-1 f] with the profile, restraints and machine parameters of ``data``."""
@@ -247,26 +322,24 @@ def forcing_from_applied(inp, y, loads, applied, data, f):
     _forcing_into(q, u, inp[0], inp[1], inp[2], loads, applied, p, f)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def accelerations_from_applied(inp, y, loads, applied, data, dy):
     """``dy/dt`` (10,) into ``dy``: [u, M^-1 f] with f from :func:`forcing_from_applied`."""
     q = y[:5]
     u = y[5:]
     o = int(data[H_PARAMS])
     p = data[o:o + 20]
-    M = scratch(data, S_MASS, 25).reshape((5, 5))
+    M = _view(data, int(data[H_SCRATCH]) + S_MASS, (5, 5))
     f = scratch(data, S_FORCING, 5)
     _mass_matrix_into(q, inp[0], p, M)
     forcing_from_applied(inp, y, loads, applied, data, f)
-    piv = scratch(data, S_PIVOTS, 5).view(np.int64)  # scratch floats holding the pivots' bits
-    lu_factor(M, piv)  # M is symmetric positive definite: never singular
-    lu_solve(M, piv, f)
+    solve_mass(M, f)
     for k in range(5):
         dy[k] = u[k]
         dy[5 + k] = f[k]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def accelerations_from_inputs(inp, y, loads, data, dy):
     """:func:`accelerations_core` with the profile inputs ``inp`` (6,) of ``t`` already
     evaluated (:func:`profile_inputs`); the right-hand sides need them for the pose too."""
@@ -283,16 +356,16 @@ def make_compiled_rhs(contact_loads):
     the integrator reports as a failure. Memoised per ``contact_loads`` (a compile cache:
     building the cfunc costs a numba-cache load, ~0.5 s, or a compilation)."""
 
-    @cfunc(RHS_SIG, cache=True)
+    @cfunc(RHS_SIG, cache=True, _nrt=False)
     def rhs(t, yp, dyp, dp):
-        n = int(carray(dp, (1,))[0])
-        data = carray(dp, (n,))
-        y = carray(yp, (N_STATE,))
-        dy = carray(dyp, (N_STATE,))
+        n = int(_view(dp, 0, (1,))[0])
+        data = _view(dp, 0, (n,))
+        y = _view(yp, 0, (N_STATE,))
+        dy = _view(dyp, 0, (N_STATE,))
         inp = scratch(data, S_INPUTS, 6)
         profile_inputs(t, data, inp)
         pose = scratch(data, S_POSE, 6)
-        loads = cached_loads(data)
+        loads = _cached_loads_view(data)
         if contact_pose(inp[0], y, data, pose):
             oc = int(data[H_CONTACT])
             out = scratch(data, S_LOADS, 6)
