@@ -38,6 +38,19 @@ def _vdp(t, yp, dyp, dp):
 
 
 @cfunc(radau.RHS_SIG, cache=True)
+def _oscillators(t, yp, dyp, dp):
+    """Two coupled damped oscillators in first-order form y = [q (2), u (2)]: q' = u,
+    u' = -K q - C u, K and C (2, 2) row-major in data[1:5] and data[5:9]."""
+    d = carray(dp, (9,))
+    y = carray(yp, (4,))
+    dy = carray(dyp, (4,))
+    dy[0] = y[2]
+    dy[1] = y[3]
+    dy[2] = -(d[1] * y[0] + d[2] * y[1]) - (d[5] * y[2] + d[6] * y[3])
+    dy[3] = -(d[3] * y[0] + d[4] * y[1]) - (d[7] * y[2] + d[8] * y[3])
+
+
+@cfunc(radau.RHS_SIG, cache=True)
 def _prothero_robinson(t, yp, dyp, dp):
     """y' = lam (y - cos t) - sin t, exact y = cos t for y(0) = 1; lam = data[1]; NaN for
     t > data[2] (to test failure exits)."""
@@ -95,6 +108,61 @@ def test_van_der_pol_matches_scipy_radau_at_tight_tolerance():
     ref = solve_ivp(_vdp_scipy, (0.0, 1.0), [2.0, -0.66], method="Radau", rtol=1e-10, atol=1e-10,
                     t_eval=t_out, args=(eps,))
     status, st, y = _run(_vdp, np.array([2.0, eps]), np.array([2.0, -0.66]), 1.0, 1e-8, 1e-8, t_out)
+    assert status == radau.FINISHED
+    np.testing.assert_allclose(y[:, 0], ref.y[0], atol=1e-6)
+    np.testing.assert_allclose(y[:, 1], ref.y[1], atol=1e-5)
+
+
+def test_second_order_systems_reduce_to_half_size():
+    """The half-size solve of a second-order system's iteration matrices (nu I - J, J = [[0, I],
+    [J21, J22]]) equals the full solve, for the real (gamma/h) and complex ((alpha + i beta)/h)
+    systems."""
+    rng = np.random.default_rng(4)
+    m = 5
+    J = np.zeros((2 * m, 2 * m))
+    J[:m, m:] = np.eye(m)
+    J[m:, :] = rng.normal(scale=1e3, size=(m, 2 * m))
+    for nu in (radau.GAMMA / 1e-3, complex(radau.ALPHA, radau.BETA) / 1e-3):
+        dtype = type(nu) if isinstance(nu, complex) else float
+        b = rng.normal(size=2 * m).astype(np.complex128 if dtype is complex else np.float64)
+        full = np.linalg.solve(nu * np.eye(2 * m) - J, b)
+        lu = np.zeros((m, m), dtype=b.dtype)
+        piv = np.zeros(m, dtype=np.int64)
+        radau._iteration_matrix(J, nu, m, lu)
+        assert radau.lu_factor(lu, piv)
+        x, tmp = b.copy(), np.zeros(m, dtype=b.dtype)
+        radau._solve_iteration(lu, piv, J, nu, m, x, tmp)
+        np.testing.assert_allclose(x, full, rtol=1e-10, atol=1e-12 * np.abs(full).max())
+
+
+def test_second_order_mode_matches_the_exponential_and_the_full_mode():
+    """A stiff second-order linear system (oscillators of 1 and ~300 rad/s, one heavily damped)
+    integrated with second_order=True: as accurate as the full-size linear algebra against the
+    matrix exponential, and the same solution to within the tolerance (rounding only)."""
+    K = np.array([[1.0, -0.5], [-0.5, 1e5]])
+    C = np.array([[0.05, 0.0], [0.0, 2e3]])
+    A = np.block([[np.zeros((2, 2)), np.eye(2)], [-K, -C]])
+    data = np.r_[9.0, K.ravel(), C.ravel()]
+    y0 = np.array([1.0, 0.01, 0.0, 0.0])
+    t_out = np.linspace(0.0, 3.0, 31)
+    exact = np.array([expm(A * t) @ y0 for t in t_out])
+    runs = {flag: _run(_oscillators, data, y0, 3.0, 1e-7, 1e-9, t_out, second_order=flag) for flag in (False, True)}
+    for flag, (status, st, y) in runs.items():
+        assert status == radau.FINISHED, flag
+        assert np.max(np.abs(y - exact)) < 2e-6, flag
+        assert st.counters()["n_steps"] < 1000, flag  # stiff: not limited by the 300 rad/s mode
+    np.testing.assert_allclose(runs[True][2], runs[False][2], rtol=0, atol=1e-7)
+    with pytest.raises(ValueError, match="even number"):
+        _run(_linear, np.r_[5.0, STIFF_A.ravel()], np.array([1.0, 1.0, 1.0]), 1.0, 1e-6, 1e-8, t_out, second_order=True)
+
+
+def test_van_der_pol_second_order_mode_matches_scipy():
+    eps = 1e-6
+    t_out = np.linspace(0.0, 1.0, 11)
+    ref = solve_ivp(_vdp_scipy, (0.0, 1.0), [2.0, -0.66], method="Radau", rtol=1e-10, atol=1e-10,
+                    t_eval=t_out, args=(eps,))
+    status, st, y = _run(_vdp, np.array([2.0, eps]), np.array([2.0, -0.66]), 1.0, 1e-8, 1e-8, t_out,
+                         second_order=True)
     assert status == radau.FINISHED
     np.testing.assert_allclose(y[:, 0], ref.y[0], atol=1e-6)
     np.testing.assert_allclose(y[:, 1], ref.y[1], atol=1e-5)

@@ -15,6 +15,11 @@ Method (Hairer & Wanner, *Solving ODEs II*, section IV.8, and their code RADAU5)
   ``(gamma/h I - J)`` and one complex system ``((alpha + i beta)/h I - J)``, each LU-factored
   once per step size (hand-written partial-pivoting LU below: factor once, solve many times;
   ``np.linalg.solve`` would refactor on every Newton iteration);
+- for a second-order system in first-order form (``second_order``: ``y = [q, u]`` with
+  ``dq/dt = u``, as RADAU5's ``M1 = M2 = n/2``), ``J = [[0, I], [J21, J22]]`` and each system
+  reduces to half the size: ``(nu I - J22 - J21/nu) x1 = r1 + (r2 - J22 r1)/nu``,
+  ``x2 = nu x1 - r1`` (``nu`` = gamma/h or (alpha + i beta)/h): an eighth of the LU work and
+  about half of each solve, the same solution up to rounding;
 - Jacobian by forward differences of ``f``, kept across steps while Newton converges fast
   (contraction ``theta <= jac_theta``) and the LU kept while ``h`` changes by less than 20 %;
 - embedded order-3 error estimate (with RADAU5's refinement after a rejected first step),
@@ -174,7 +179,7 @@ def new_state(t0: float, y0, h0: float = 0.0) -> RadauState:
 
 def integrate(rhs, data, state: RadauState, t_stop: float, t_bound: float, rtol: float, atol,
               max_step: float = math.inf, fd_min=None, ybound=None, t_out=None, y_out=None,
-              jac_theta: float = 0.1) -> int:
+              jac_theta: float = 0.1, second_order: bool = False) -> int:
     """Advance ``state`` until ``t >= t_stop`` (steps never pass ``t_bound``); returns a status
     code (:data:`RUNNING`, :data:`FINISHED` or a negative failure, :data:`STATUS_TEXT`).
 
@@ -188,6 +193,9 @@ def integrate(rhs, data, state: RadauState, t_stop: float, t_bound: float, rtol:
         as the integration passes them; ``state.iwork[I_NOUT]`` counts the rows filled.
     jac_theta: keep the Jacobian while the Newton contraction rate stays below this (RADAU5's
         ``THET``; 0.001 there, larger = fewer Jacobians).
+    second_order: the right-hand side has ``dy[:n/2] = y[n/2:]`` exactly (n even; not
+        checked): the linear systems are solved at half size (module docstring). Keep it the
+        same for every call on one state (the stored LU's size depends on it).
     """
     n = state.n
     atol = np.broadcast_to(np.asarray(atol, dtype=float), (n,)).copy()
@@ -199,9 +207,11 @@ def integrate(rhs, data, state: RadauState, t_stop: float, t_bound: float, rtol:
         raise ValueError(f"radau: rtol and atol must be > 0, got rtol={rtol}, atol={atol}")
     if y_out.shape != (t_out.size, n):
         raise ValueError(f"radau: y_out must have shape {(t_out.size, n)}, got {y_out.shape}")
+    if second_order and n % 2:
+        raise ValueError(f"radau: second_order needs an even number of components, got {n}")
     return int(integrate_core(rhs, data, state.rwork, state.cwork, state.iwork, float(t_stop),
                               float(t_bound), float(rtol), atol, float(max_step), fd_min, ybound,
-                              t_out, y_out, float(jac_theta)))
+                              t_out, y_out, float(jac_theta), n // 2 if second_order else 0))
 
 
 # ---------------------------------------------------------------- linear algebra
@@ -259,6 +269,44 @@ def lu_solve(a, piv, b):
         b[i] = s / a[i, i]
 
 
+@njit(cache=True, _nrt=False)
+def _solve_iteration(LU, piv, J, nu, m, b, tmp):
+    """Solve ``(nu I - J) x = b`` in place in ``b`` (n,), real or complex alike, with the LU
+    factors of ``nu I - J`` (m = 0) or, for a second-order system (m = n/2, ``J = [[0, I],
+    [J21, J22]]``), of ``nu I - J22 - J21/nu`` (m, m); tmp: (m,) of b's type."""
+    if m == 0:
+        lu_solve(LU, piv, b)
+        return
+    inv = 1.0 / nu
+    for i in range(m):
+        s = b[m + i]
+        for k in range(m):
+            s -= J[m + i, m + k] * b[k]
+        tmp[i] = b[i] + s * inv
+    lu_solve(LU, piv, tmp)
+    for i in range(m):
+        b[m + i] = nu * tmp[i] - b[i]
+        b[i] = tmp[i]
+
+
+@njit(cache=True, _nrt=False)
+def _iteration_matrix(J, nu, m, out):
+    """``nu I - J`` (n, n) into out (m = 0), or for a second-order system (m = n/2) the reduced
+    ``nu I - J22 - J21/nu`` (m, m); nu real or complex as out."""
+    if m == 0:
+        n = J.shape[0]
+        for i in range(n):
+            for j in range(n):
+                out[i, j] = -J[i, j]
+            out[i, i] += nu
+        return
+    inv = 1.0 / nu
+    for i in range(m):
+        for j in range(m):
+            out[i, j] = -J[m + i, m + j] - J[m + i, j] * inv
+        out[i, i] += nu
+
+
 # ---------------------------------------------------------------- the integrator
 
 
@@ -294,15 +342,17 @@ def _initial_step(f, data, t, y, f0, scal, max_step, t_bound, iw):
 
 @njit(cache=True)
 def integrate_core(f, data, rw, cw, iw, t_stop, t_bound, rtol, atol, max_step, fd_min, ybound,
-                   t_out, y_out, jac_theta):
-    """Compiled body of :func:`integrate` (same arguments, the state as its three arrays)."""
+                   t_out, y_out, jac_theta, m):
+    """Compiled body of :func:`integrate` (same arguments, the state as its three arrays;
+    m = n/2 for a second-order system, else 0)."""
     n = atol.size
     y = rw[R_HEAD:R_HEAD + n]
     f0 = rw[R_HEAD + n:R_HEAD + 2 * n]
     cont = rw[R_HEAD + 2 * n:R_HEAD + 6 * n].reshape((4, n))
     J = rw[R_HEAD + 6 * n:R_HEAD + 6 * n + n * n].reshape((n, n))
-    LU = rw[R_HEAD + 6 * n + n * n:R_HEAD + 6 * n + 2 * n * n].reshape((n, n))
-    LUC = cw.reshape((n, n))
+    nl = n if m == 0 else m  # size of the factored systems
+    LU = rw[R_HEAD + 6 * n + n * n:R_HEAD + 6 * n + n * n + nl * nl].reshape((nl, nl))
+    LUC = cw[:nl * nl].reshape((nl, nl))
     piv = iw[I_HEAD:I_HEAD + n]
     pivc = iw[I_HEAD + n:I_HEAD + 2 * n]
 
@@ -314,6 +364,8 @@ def integrate_core(f, data, rw, cw, iw, t_stop, t_bound, rtol, atol, max_step, f
     scal = np.empty(n)
     r1 = np.empty(n)
     r2 = np.empty(n, dtype=np.complex128)
+    t1 = np.empty(max(m, 1))
+    t2 = np.empty(max(m, 1), dtype=np.complex128)
     fnewt = max(10.0 * EPS / rtol, min(0.03, math.sqrt(rtol)))
 
     t = rw[R_T]
@@ -365,16 +417,12 @@ def integrate_core(f, data, rw, cw, iw, t_stop, t_bound, rtol, atol, max_step, f
             iw[I_NEED_JAC] = 0
             iw[I_JAC_FRESH] = 1
             iw[I_LU_VALID] = 0
+        fr = GAMMA / h
+        fc = complex(ALPHA / h, BETA / h)
         if iw[I_LU_VALID] == 0 or h != rw[R_HLU]:
-            fr = GAMMA / h
-            fc = complex(ALPHA / h, BETA / h)
-            for i in range(n):
-                for j in range(n):
-                    LU[i, j] = -J[i, j]
-                    LUC[i, j] = -J[i, j]
-                LU[i, i] += fr
-                LUC[i, i] += fc
-            ok = lu_factor(LU, piv) and lu_factor(LUC, pivc)
+            _iteration_matrix(J, fr, m, LU)
+            _iteration_matrix(J, fc, m, LUC)
+            ok = lu_factor(LU, piv[:nl]) and lu_factor(LUC, pivc[:nl])
             iw[I_NLU] += 1
             rw[R_HLU] = h
             iw[I_LU_VALID] = 1
@@ -434,8 +482,8 @@ def integrate_core(f, data, rw, cw, iw, t_stop, t_bound, rtol, atol, max_step, f
             if not finite:
                 diverged = True
                 break
-            lu_solve(LU, piv, r1)
-            lu_solve(LUC, pivc, r2)
+            _solve_iteration(LU, piv, J, fr, m, r1, t1)
+            _solve_iteration(LUC, pivc, J, fc, m, r2, t2)
             newt += 1
             s = 0.0
             for i in range(n):
@@ -483,7 +531,7 @@ def integrate_core(f, data, rw, cw, iw, t_stop, t_bound, rtol, atol, max_step, f
         # embedded error estimate
         for i in range(n):
             r1[i] = f0[i] + (DD1 * Z[0, i] + DD2 * Z[1, i] + DD3 * Z[2, i]) / h
-        lu_solve(LU, piv, r1)
+        _solve_iteration(LU, piv, J, fr, m, r1, t1)
         err = _rms(r1, scal)
         if err >= 1.0 and (iw[I_FIRST] == 1 or iw[I_REJECTED] == 1):
             # RADAU5's refinement: one more application of the iteration matrix, through f
@@ -493,7 +541,7 @@ def integrate_core(f, data, rw, cw, iw, t_stop, t_bound, rtol, atol, max_step, f
             iw[I_NFEV] += 1
             for i in range(n):
                 r1[i] = dy[i] + (DD1 * Z[0, i] + DD2 * Z[1, i] + DD3 * Z[2, i]) / h
-            lu_solve(LU, piv, r1)
+            _solve_iteration(LU, piv, J, fr, m, r1, t1)
             err = _rms(r1, scal)
         if not math.isfinite(err):
             err = 1e10

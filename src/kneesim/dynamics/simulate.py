@@ -138,11 +138,15 @@ class _Radau5Run:
         self.fd_min = np.r_[_FD_STEP, _FD_STEP]
         self.args = (float(t_end), float(rtol), np.asarray(atol, float), float(max_step))
         self.jac_theta = float(jac_theta)
+        # the state is [q (5), u (5)] with dq/dt = u exactly (compiled.accelerations_from_applied):
+        # radau5 solves its linear systems at half size
+        self.second_order = True
         self.y0 = np.asarray(y0, float)
         # warm-up: compiles (or loads from numba's cache) this right-hand side's integrator
         warm = radau.new_state(0.0, self.y0)
         radau.integrate(self.rhs, self.data, warm, 0.0, self.args[0], self.args[1], self.args[2],
-                        self.args[3], self.fd_min, self.ybound, jac_theta=self.jac_theta)
+                        self.args[3], self.fd_min, self.ybound, jac_theta=self.jac_theta,
+                        second_order=self.second_order)
         if self._py is not None:
             self._py.raise_interrupt()  # Ctrl-C during the warm-up
         if self._recorder is not None:  # compile the recorder now too (set-up, not run time)
@@ -186,7 +190,7 @@ class _Radau5Run:
             c0 = time.process_time()
             self.status = radau.integrate(self.rhs, self.data, st, t_stop, t_end, rtol, atol,
                                           max_step, self.fd_min, self.ybound, t_out, y_out,
-                                          self.jac_theta)
+                                          self.jac_theta, second_order=self.second_order)
             self.integrator_cpu_s += time.process_time() - c0
             if self._py is not None:
                 self._py.raise_interrupt()  # Ctrl-C inside the contact callback: not a divergence
