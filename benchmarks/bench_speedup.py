@@ -16,10 +16,13 @@ of ``--repeats`` rounds in which the two models take turns), contact evaluations
 (``surrogate_loads_packed`` timed directly in a compiled loop over the poses of the
 surrogate run, best of several rounds, times the run's evaluations) and the rest
 (integrator arithmetic, right-hand side, output recording and Python between chunks:
-the measured CPU minus the Kriging share); and the cycle split into the Kriging, the
-dynamics (the compiled right-hand side timed alone with its load cache hit, times the run's
-calls), Radau's own arithmetic (the integrator's CPU minus both) and the output recording
-with Python between chunks (the run's CPU outside the integrator).
+the measured CPU minus the Kriging share); and the cycle split into the Kriging of the
+integration, the dynamics (the compiled right-hand side timed alone with its load cache hit,
+times the run's calls), the rest of the integrator's CPU (Radau's own arithmetic plus what the
+Kriging and the dynamics cost more inside the run than alone in a loop: a sampling profile of
+the run, docs/performance.md, puts Radau's own share at a few tenths of a ms and the rest on
+caches), and the output recording with Python between chunks (the run's CPU outside the
+integrator, of which the output rows' Kriging).
 """
 
 from __future__ import annotations
@@ -134,10 +137,13 @@ def bench_model(path: Path, solvers, repeats: int) -> None:
                   f"{call * 1e6:.2f} us ({100 * kriging / total:.0f} %) + integrator, rhs, recording and "
                   f"Python {(total - kriging) / evals * 1e6:.2f} us; of the run's CPU, "
                   f"{integ:.4f} s inside the integrator, {total - integ:.4f} s recording + Python")
+            rows = r.settings["contact_evaluations"]["output"]
             print(f"{solver:8s} surrogate cycle split: Kriging {kriging * 1e3:.2f} ms, dynamics (rhs without "
-                  f"contact, {r.settings['n_rhs_calls']} calls) {dyn * 1e3:.2f} ms, Radau arithmetic "
-                  f"{(integ - kriging - dyn) * 1e3:.2f} ms, output recording + Python {(r.cpu_s - integ) * 1e3:.2f} ms "
-                  f"(of the last run, {r.cpu_s * 1e3:.2f} ms; the Kriging and dynamics timed apart, best of rounds)")
+                  f"contact, {r.settings['n_rhs_calls']} calls) {dyn * 1e3:.2f} ms, Radau arithmetic + in-run "
+                  f"cache cost {(integ - kriging - dyn) * 1e3:.2f} ms, output recording + Python "
+                  f"{(r.cpu_s - integ) * 1e3:.2f} ms (of which the {rows} output rows' Kriging "
+                  f"{call * rows * 1e3:.2f} ms) (of the last run, {r.cpu_s * 1e3:.2f} ms; the Kriging and dynamics "
+                  f"timed apart, best of rounds)")
 
 
 def main() -> None:

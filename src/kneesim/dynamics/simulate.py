@@ -240,6 +240,12 @@ class _NoBar:
         pass
 
 
+def _stack(blocks, k: int, width):
+    """Column ``k`` of the output blocks as one array ((m,) if width is None, else (m, width))."""
+    shape = (0,) if width is None else (0, width)
+    return np.concatenate([b[k] for b in blocks]) if blocks else np.zeros(shape)
+
+
 def _progress_bar(t_end: float, progress: bool):
     if not progress:
         return _NoBar()
@@ -366,7 +372,9 @@ def simulate(
     settings["equilibrium_cpu_s"] = equilibrium_cpu_s
     cpu0 = time.process_time()
 
-    poses, loads_out, applied_out, times, parts_out = [], [], [], [], []
+    # output rows in time order, as blocks (t (k,), pose (k, 6), loads (k, 6), applied (k, 3),
+    # compartments (k, 6)): a compiled chunk is one block (no per-row Python objects)
+    blocks = []
     no_parts = np.full(6, np.nan)
     status, message = "ok", ""
     no_contact_since = None
@@ -390,11 +398,9 @@ def simulate(
                 )
         else:
             no_contact_since = None
-        times.append(t)
-        poses.append(pose)
-        loads_out.append(L)
-        applied_out.append((f_ax, f_ap, t_ie))
-        parts_out.append(parts)
+        blocks.append((np.array([t], dtype=float), np.asarray(pose, dtype=float).reshape(1, 6),
+                       np.asarray(L, dtype=float).reshape(1, 6), np.array([[f_ax, f_ap, t_ie]], dtype=float),
+                       np.asarray(parts, dtype=float).reshape(1, 6)))
 
     def record_block(ts, ys, computed):
         """``record`` of the rows of a compiled run's chunk (``_Radau5Run.run``): one numpy
@@ -406,11 +412,7 @@ def simulate(
                 record(ts[i], ys[i], (P[i], L[i], A[i]))
             return
         counter.counts["output"] += ts.size
-        times.extend(ts.tolist())
-        poses.extend(P)
-        loads_out.extend(L)
-        applied_out.extend(A)
-        parts_out.extend([no_parts] * ts.size)
+        blocks.append((np.array(ts, dtype=float), P, L, A, np.broadcast_to(no_parts, (ts.size, 6))))
 
     def evaluate_row(t, y):
         fl = system.flexion(t)
@@ -499,11 +501,11 @@ def simulate(
         "equilibrium_machine_q": equilibrium_q.tolist(),
     })
     return SimulationResult(
-        time_s=np.asarray(times, dtype=float),
-        pose=np.asarray(poses, dtype=float).reshape(-1, 6),
-        loads=np.asarray(loads_out, dtype=float).reshape(-1, 6),
-        applied=np.asarray(applied_out, dtype=float).reshape(-1, 3),
-        compartments=np.asarray(parts_out, dtype=float).reshape(-1, 6),
+        time_s=_stack(blocks, 0, None),
+        pose=_stack(blocks, 1, 6),
+        loads=_stack(blocks, 2, 6),
+        applied=_stack(blocks, 3, 3),
+        compartments=_stack(blocks, 4, 6),
         status=status,
         message=message,
         cpu_s=cpu_s,
