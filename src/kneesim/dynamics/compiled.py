@@ -387,11 +387,11 @@ def make_compiled_recorder(contact_loads):
     surrogate simulation; docs/performance.md). Output rows are not counted as contact evaluations
     of the integration."""
 
-    @njit
+    @njit(_nrt=False)  # uncounted, as the rhs: per-row views cost incref/decref calls
     def record_rows(t_out, y_out, i0, i1, data, poses, loads, applied):
         oc = int(data[H_CONTACT])
         cdata = data[oc:oc + int(data[H_CONTACT_LEN])]
-        inp = np.empty(6)
+        inp = scratch(data, S_INPUTS, 6)  # the rhs's scratch: never in use between chunks
         for i in range(i0, i1):
             profile_inputs(t_out[i], data, inp)
             relative_pose_into(y_out[i], inp[0], poses[i])
