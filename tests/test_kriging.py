@@ -347,10 +347,14 @@ def test_warm_start_from_a_subset_fit_reaches_the_cold_optimum_in_fewer_evaluati
     assert warm.neg_log_likelihood_ <= cold.neg_log_likelihood_ + 1e-2  # L-BFGS-B tolerance
     np.testing.assert_allclose(warm.theta_, cold.theta_, rtol=2e-2)
     assert warm.n_evaluations_ < cold.n_evaluations_ / 2
-    # and the start is where it says: from the optimum itself, L-BFGS-B stops at once
-    again = Kriging(trend=1, correlation=correlation, n_starts=1, bounds=box, theta_start=cold.theta_).fit(x, y)
-    np.testing.assert_allclose(again.theta_, cold.theta_, rtol=1e-3)
-    assert again.n_evaluations_ < warm.n_evaluations_
+    # and the start is where it says: one L-BFGS-B iteration from the optimum stays there
+    # (its line search finds nothing better), while from the default start it does not get there
+    again = Kriging(trend=1, correlation=correlation, n_starts=1, bounds=box, theta_start=cold.theta_,
+                    maxiter=1).fit(x, y)
+    np.testing.assert_allclose(again.theta_, cold.theta_, rtol=1e-9)
+    assert again.neg_log_likelihood_ <= cold.neg_log_likelihood_ + 1e-6
+    default = Kriging(trend=1, correlation=correlation, n_starts=1, bounds=box, maxiter=1).fit(x, y)
+    assert np.max(np.abs(default.theta_ / cold.theta_ - 1.0)) > 1e-2
     with pytest.raises(ValueError, match="theta_start must be positive"):
         Kriging(theta_start=[1.0, -1.0, 1.0])
     with pytest.raises(ValueError, match="theta_start must have 3 entries"):
