@@ -388,6 +388,27 @@ def _linear_hits(R, q, idx, tri, origins, normals, half_a, half_b, insert_curv, 
     return n_out, n_back
 
 
+@njit(cache=True)
+def _femoral_rays(R, q, origins, normals):
+    """Every element's ray in the shifted femoral frame, as Embree takes them: origins
+    ``(o - q) R`` and directions ``n R`` (k, 3) float32 from the insert-frame ``origins`` and
+    ``normals`` (k, 3) float64 (``R``, ``q`` as in :func:`_linear_hits`), formed in float64 and
+    rounded once; one compiled pass, since numpy's products and temporaries cost more than the
+    arithmetic (docs/performance.md)."""
+    k = origins.shape[0]
+    o32 = np.empty((k, 3), dtype=np.float32)
+    d32 = np.empty((k, 3), dtype=np.float32)
+    for i in range(k):
+        x0 = origins[i, 0] - q[0]
+        x1 = origins[i, 1] - q[1]
+        x2 = origins[i, 2] - q[2]
+        n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+        for j in range(3):
+            o32[i, j] = x0 * R[0, j] + x1 * R[1, j] + x2 * R[2, j]
+            d32[i, j] = n0 * R[0, j] + n1 * R[1, j] + n2 * R[2, j]
+    return o32, d32
+
+
 def _support_cells(points: np.ndarray, cell_mm: float = 2.0):
     """``points`` (k, 3) grouped in cubic cells for :func:`_support_min`: (points sorted by
     cell (k, 3), cell start offsets (c + 1,), cell centres (c, 3), cell radii (c,)) mm."""
@@ -482,10 +503,6 @@ class EFContactModel(ContactModel):
         self._areas = np.ascontiguousarray(grid.areas, dtype=float)
         self._medial = np.asarray(grid.compartment) == MEDIAL
         self._origins = centers - self._L * normals  # ray origins, insert frame (mm)
-        # Embree's float32 copies of the rays; exact float64 hit distances are recomputed for
-        # the few rays that hit.
-        self._origins32 = self._origins.astype(np.float32)
-        self._normals32 = normals.astype(np.float32)
         # Load of a unit pressure on each element: [A n, c x A n] (n, 6), N/MPa and N mm/MPa;
         # the loads are then one small product with the pressures of the elements in contact.
         an = self._areas[:, None] * normals
@@ -573,9 +590,7 @@ class EFContactModel(ContactModel):
         R, p = pose_to_transform(pose)
         # femoral frame: x_f = R^T (x - p); as rows: (x - p) @ R; then shift to the scene centre.
         q = p + R @ self._shift
-        R32 = R.astype(np.float32)
-        origins32 = self._origins32 @ R32 - (q @ R).astype(np.float32)
-        dirs32 = self._normals32 @ R32
+        origins32, dirs32 = _femoral_rays(R, q, self._origins, self._normals)
         tri = self._scene.run(origins32, dirs32, dists=self._tfar)
         idx = np.flatnonzero(tri >= 0)
         deep, d_deep = self._below_origins(R, p, q, origins32, dirs32)
