@@ -16,7 +16,7 @@ import trimesh
 from scipy.integrate import quad
 
 from kneesim.contact.base import ContactModel
-from kneesim.contact.ef import EFContactModel, EFParameters
+from kneesim.contact.ef import EFContactModel, EFParameters, _femoral_rays
 from kneesim.contact.laws import foundation_modulus_mpa, pressure_mpa
 from kneesim.geometry import grid as grid_module
 from kneesim.geometry.grid import LATERAL, MEDIAL, ElementGrid
@@ -162,6 +162,23 @@ def test_grid_refinement_converges(sphere, quadrature):
         errors.append(float(np.sqrt(np.mean(np.square(e)))))
     assert all(a > b or b < 1e-3 for a, b in zip(errors, errors[1:])), errors
     assert errors[-1] < 0.002
+
+
+def test_rays_in_the_femoral_frame_are_the_rotated_insert_rays():
+    """The compiled ray transform is (o - q) R and n R in float64, rounded once to float32;
+    and the rays it gives, mapped back by the pose, are the insert-frame rays."""
+    rng = np.random.default_rng(3)
+    origins = rng.uniform(-30.0, 30.0, (57, 3))
+    normals = rng.normal(size=(57, 3))
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    R = pose_rotation(4.0, -7.0, 38.0)
+    q = np.array([1.5, -2.0, 0.7])
+    o32, d32 = _femoral_rays(R, q, origins, normals)
+    assert o32.dtype == d32.dtype == np.float32 and o32.shape == d32.shape == (57, 3)
+    np.testing.assert_array_equal(o32, ((origins - q) @ R).astype(np.float32))
+    np.testing.assert_array_equal(d32, (normals @ R).astype(np.float32))
+    np.testing.assert_allclose(o32.astype(float) @ R.T + q, origins, atol=1e-5)
+    np.testing.assert_allclose(d32.astype(float) @ R.T, normals, atol=1e-6)
 
 
 def test_no_contact_and_look_back(sphere):
