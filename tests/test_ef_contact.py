@@ -294,6 +294,22 @@ def builtin_model():
     return EFContactModel.from_implant(implant, grid_shape=(63, 35))
 
 
+def test_a_worn_copy_shares_the_femur_and_equals_a_model_built_worn(builtin_model):
+    """worn() reuses the femur's scene and frames (wear changes only the insert) and gives the
+    loads of a model built from scratch with the same wear, bit for bit; wear lowers them."""
+    m = builtin_model
+    depth = 0.02 * np.exp(-((m.grid.centers[:, 0] / 8.0) ** 2))  # mm, a worn band around x = 0
+    worn = m.worn(depth)
+    fresh = EFContactModel(m.femoral, m.grid, m.params, depth)
+    assert worn._femoral_surface is m._femoral_surface
+    assert fresh._femoral_surface is not m._femoral_surface
+    for pose in ([0.3, -0.1, 0.1, 0.05, -1.0, 0.0], [5.3, -2.878, -0.34, 0.085, -3.0, 18.74]):
+        np.testing.assert_array_equal(worn.loads(pose), fresh.loads(pose))
+        assert worn.loads(pose)[1] < m.loads(pose)[1]
+    assert pickle.loads(pickle.dumps(worn)).loads([0.0, -0.15, 0.0, 0.0, 0.0, 0.0])[1] == worn.loads(
+        [0.0, -0.15, 0.0, 0.0, 0.0, 0.0])[1]
+
+
 def test_builtin_pure_compression_symmetric(builtin_model):
     prev = 0.0
     for yt in (-0.05, -0.1, -0.2, -0.3):

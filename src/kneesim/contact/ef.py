@@ -468,6 +468,50 @@ def _deep_rays(cand, low, origins, normals, origins32, dirs32):
     return o, d, reach
 
 
+class _FemoralSurface:
+    """What an :class:`EFContactModel` derives from its femoral mesh alone (shifted femoral
+    frame, mm): the Embree scene, the facets' barycentric frames, vertex normals and their
+    gradients, the Phong crease weights and bulge, the hull's cells. Built once per mesh and
+    surface reading (``smooth``) and shared by the model's worn copies (:meth:`EFContactModel.worn`),
+    so that a wear update does not rebuild them: the hull and the scene dominate a model's
+    construction."""
+
+    FIELDS = ("shift", "faces", "vert_p", "tri_v0", "tri_n", "tri_e", "tri_gram_inv", "vert_n", "smooth",
+              "normal_grad", "vert_c", "bulge", "hull_cells", "scene")
+
+    def __init__(self, femoral: trimesh.Trimesh, smooth: bool):
+        # Embree works in float32: shift the scene to the mesh's box centre to keep precision.
+        verts = np.asarray(femoral.vertices, dtype=float)
+        self.shift = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
+        # Barycentric data of each facet (hit point -> weights of its vertex normals), for the
+        # penetration slope of the linear quadrature: interpolated normals make the slope
+        # continuous across facet edges (facet normals would jump there, and so would loads).
+        self.faces = np.ascontiguousarray(femoral.faces, dtype=np.int64)
+        self.vert_p = verts - self.shift  # (nv, 3) float64, shifted femoral frame
+        self.tri_v0, self.tri_n, self.tri_e, self.tri_gram_inv, twice_area = facet_frames(self.vert_p, self.faces)
+        self.vert_n = np.asarray(femoral.vertex_normals, dtype=float)
+        self.smooth = smooth
+        self.normal_grad = normal_gradients(self.faces, self.vert_n, self.tri_e, self.tri_gram_inv,
+                                            twice_area, self.smooth)
+        self.vert_c = crease_weights(self.faces, self.vert_n, self.tri_n) if self.smooth else np.zeros(len(verts))
+        # rays run this much further, so that a facet whose Phong surface reaches an element
+        # while its flat chord does not yet is still found
+        self.bulge = phong_bulge(self.faces, self.vert_p, self.vert_n, self.vert_c) if self.smooth else 0.0
+        # Past the look-back (module docstring): the femur's hull vertices in cells, for its
+        # lowest point.
+        try:
+            hull = verts[ConvexHull(verts).vertices]
+        except (QhullError, ValueError):  # flat or degenerate surface: every vertex
+            hull = verts
+        self.hull_cells = _support_cells(hull)
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(
+            scene=self.scene,
+            vertices=(verts - self.shift).astype(np.float32),
+            indices=np.asarray(femoral.faces, dtype=np.int32),
+        )
+
+
 class EFContactModel(ContactModel):
     """Elastic-foundation contact between a rigid femoral mesh and an EF layer on the insert.
 
@@ -483,7 +527,7 @@ class EFContactModel(ContactModel):
     """
 
     def __init__(self, femoral: trimesh.Trimesh, grid: ElementGrid, params: EFParameters = EFParameters(),
-                 wear_depth_mm=None):
+                 wear_depth_mm=None, *, _femoral_surface=None):
         _check_grid(grid)
         if len(femoral.faces) == 0:
             raise ValueError("femoral mesh has no faces")
@@ -507,41 +551,18 @@ class EFContactModel(ContactModel):
         # the loads are then one small product with the pressures of the elements in contact.
         an = self._areas[:, None] * normals
         self._unit_loads = np.hstack([an, np.cross(centers, an)])
-        # Embree works in float32: shift the scene to the mesh's box centre to keep precision.
-        verts = np.asarray(femoral.vertices, dtype=float)
-        self._shift = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
-        # Barycentric data of each facet (hit point -> weights of its vertex normals), for the
-        # penetration slope of the linear quadrature: interpolated normals make the slope
-        # continuous across facet edges (facet normals would jump there, and so would loads).
-        self._faces = np.ascontiguousarray(femoral.faces, dtype=np.int64)
-        self._vert_p = verts - self._shift  # (nv, 3) float64, shifted femoral frame
-        self._tri_v0, self._tri_n, self._tri_e, self._tri_gram_inv, twice_area = facet_frames(self._vert_p, self._faces)
-        self._vert_n = np.asarray(femoral.vertex_normals, dtype=float)
-        self._smooth = params.surface == "smooth"
-        self._normal_grad = normal_gradients(self._faces, self._vert_n, self._tri_e, self._tri_gram_inv,
-                                              twice_area, self._smooth)
-        self._vert_c = crease_weights(self._faces, self._vert_n, self._tri_n) if self._smooth else np.zeros(len(verts))
-        # rays run this much further, so that a facet whose Phong surface reaches an element
-        # while its flat chord does not yet is still found
-        self._bulge = phong_bulge(self._faces, self._vert_p, self._vert_n, self._vert_c) if self._smooth else 0.0
-        # Past the look-back (module docstring): the femur's hull vertices in cells (for its
-        # lowest point), the elements by ray-origin height, the articular surface by (x, z).
-        try:
-            hull = verts[ConvexHull(verts).vertices]
-        except (QhullError, ValueError):  # flat or degenerate surface: every vertex
-            hull = verts
-        self._hull_cells = _support_cells(hull)
-        # elements whose ray along -n does not descend sort last: always cast
+        # the femur's own data (scene, facet frames, hull): shared by the worn models made from
+        # this one, since wear changes only the insert
+        surface = _femoral_surface if _femoral_surface is not None else _FemoralSurface(femoral, params.surface == "smooth")
+        self._femoral_surface = surface
+        for name in _FemoralSurface.FIELDS:
+            setattr(self, "_" + name, getattr(surface, name))
+        # Past the look-back: the elements by ray-origin height (those whose ray along -n does
+        # not descend sort last: always cast), the articular surface by (x, z).
         height = np.where(normals[:, 1] > 0.0, self._origins[:, 1], np.inf)
         self._by_height = np.argsort(height, kind="stable")
         self._sorted_origin_y = height[self._by_height]
         self._surface_xz = cKDTree(centers[:, [0, 2]])
-        self._scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(
-            scene=self._scene,
-            vertices=(verts - self._shift).astype(np.float32),
-            indices=np.asarray(femoral.faces, dtype=np.int32),
-        )
         self._linear_quadrature = params.quadrature == "linear"
         if self._linear_quadrature:
             self._half_a, self._half_b, self._insert_curv = _element_half_edges(grid)
@@ -568,7 +589,7 @@ class EFContactModel(ContactModel):
     def worn(self, wear_depth_mm) -> "EFContactModel":
         """The same model on ``grid`` worn by ``wear_depth_mm`` (n,) mm (from the unworn grid,
         not added to this model's wear)."""
-        return type(self)(self.femoral, self.grid, self.params, wear_depth_mm)
+        return type(self)(self.femoral, self.grid, self.params, wear_depth_mm, _femoral_surface=self._femoral_surface)
 
     @property
     def n_elements(self) -> int:
