@@ -25,6 +25,18 @@ def test_without_avx512_nothing_is_set(monkeypatch):
     monkeypatch.setattr(_jit_vectors, "_cpu_reports_avx512", lambda: False)
     env = {}
     assert _jit_vectors.configure(env) == "256" and env == {}
+    assert _jit_vectors.vector_setting(env) == "numba default (the CPU has no AVX-512)"
+    monkeypatch.setattr(_jit_vectors, "_cpu_reports_avx512", lambda: True)
+    assert _jit_vectors.vector_setting(env) == "numba default (256-bit vectors on AVX-512)"
+
+
+def test_versions_name_the_cpu_that_timed_them():
+    from kneesim.versions import cpu_description, package_versions
+
+    cpu = package_versions()["cpu"]
+    assert cpu == cpu_description() and cpu.endswith(" cores")
+    name, cores = cpu.rsplit(", ", 1)
+    assert name and int(cores.split()[0]) >= 1
 
 
 def test_on_avx512_the_host_features_plus_no_256_preference(monkeypatch):

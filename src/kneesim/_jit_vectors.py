@@ -87,4 +87,6 @@ def vector_setting(environ=os.environ) -> str:
         return "512-bit vectors (NUMBA_CPU_FEATURES has -prefer-256-bit)"
     if features or environ.get("NUMBA_CPU_NAME"):
         return "user's NUMBA_CPU_FEATURES / NUMBA_CPU_NAME"
+    if not _cpu_reports_avx512():
+        return "numba default (the CPU has no AVX-512)"
     return "numba default (256-bit vectors on AVX-512)"
