@@ -40,10 +40,10 @@ def _earlier_result(out: Path, **kw) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(out.iterdir())}
 
 
-def _spawn(out: Path):
+def _spawn(out: Path, *extra: str):
     # SIGINT's default disposition in the child, whatever this test runner inherited (a
     # background job may ignore SIGINT, and the child would inherit that)
-    return subprocess.Popen([*KNEESIM, *CHILD, "--out", str(out)], stdout=subprocess.PIPE,
+    return subprocess.Popen([*KNEESIM, *CHILD, *extra, "--out", str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
@@ -63,14 +63,14 @@ def test_ctrl_c_during_integration_exits_130_not_diverged(tmp_path):
     """Was: exit 1, "simulation diverged: (at t=0.595 s)", the earlier run overwritten."""
     out = tmp_path / "run"
     before = _earlier_result(out)
-    p = _spawn(out)
+    p = _spawn(out, "--cycles", "3")  # three cycles: the interrupt lands mid-integration on a fast host too
     seen = b""
     deadline = time.monotonic() + 120
     while b"simulate:" not in seen:  # the progress bar appears as the integration starts
         chunk = os.read(p.stderr.fileno(), 4096)
         assert chunk and time.monotonic() < deadline, seen.decode()
         seen += chunk
-    time.sleep(0.3)  # well inside the ~2 s integration of the 15 x 9 grid
+    time.sleep(0.3)  # well inside the integration of three cycles on the 15 x 9 grid
     _interrupt_and_check(p, out, before)
 
 
