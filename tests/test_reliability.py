@@ -5,6 +5,7 @@ the code before the fix. The two SIGINT tests run a real ``kneesim simulate`` ch
 
 from __future__ import annotations
 
+import argparse
 import glob
 import json
 import os
@@ -91,14 +92,19 @@ def test_ctrl_c_while_the_outputs_are_written_keeps_the_earlier_result(tmp_path)
 class _InterruptedModel:
     """The closed-form contact, and Ctrl-C arriving in its ``loads`` after ``after`` calls."""
 
-    def __init__(self, after: int):
+    def __init__(self, after: int, wrapped: bool = False):
         from kneesim.contact.analytic import TwoSphereFoundation
 
-        self.model, self.after, self.calls = TwoSphereFoundation(), after, 0
+        self.model, self.after, self.calls, self.wrapped = TwoSphereFoundation(), after, 0, wrapped
 
     def loads(self, pose):
         self.calls += 1
         if self.calls == self.after:
+            if self.wrapped:  # as a numba dispatcher surfaces Ctrl-C that arrived while it ran
+                try:
+                    raise KeyboardInterrupt
+                except KeyboardInterrupt as exc:
+                    raise SystemError("CPUDispatcher(<function f>) returned a result with an exception set") from exc
             raise KeyboardInterrupt
         return self.model.loads(pose)
 
@@ -110,6 +116,80 @@ def test_an_interrupt_in_the_python_contact_callback_is_no_divergence():
 
     with pytest.raises(KeyboardInterrupt):
         simulate(_InterruptedModel(after=800), progress=False, samples_per_cycle=101)  # of ~1700
+
+
+def test_an_interrupt_wrapped_by_a_compiled_call_is_still_an_interrupt(tmp_path, monkeypatch, capsys):
+    """Was (CI, intermittently): Ctrl-C arriving inside a numba call of the EF model surfaced as
+    "SystemError: CPUDispatcher(...) returned a result with an exception set", the run reported
+    as diverged and the earlier result overwritten. Now the callback, and the command line,
+    take the KeyboardInterrupt behind it; an ordinary SystemError stays an error."""
+    from kneesim.cli import main as cli_main
+    from kneesim.dynamics.compiled import interrupt_in
+    from kneesim.dynamics.simulate import simulate
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate(_InterruptedModel(after=800, wrapped=True), progress=False, samples_per_cycle=101)
+    try:
+        raise ValueError("plain")
+    except ValueError as plain:
+        assert interrupt_in(plain) is None and interrupt_in(None) is None
+
+    def wrapped_ctrl_c(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("returned a result with an exception set") from exc
+
+    def other_system_error(args):
+        raise SystemError("something else")
+
+    class _Parser:  # a command whose run is the function under test
+        def __init__(self, func):
+            self.func = func
+
+        def parse_args(self, argv):
+            return argparse.Namespace(func=self.func)
+
+    monkeypatch.setattr(cli_main, "build_parser", lambda: _Parser(wrapped_ctrl_c))
+    assert cli_main.main([]) == 130
+    assert "kneesim: interrupted" in capsys.readouterr().err
+    monkeypatch.setattr(cli_main, "build_parser", lambda: _Parser(other_system_error))
+    with pytest.raises(SystemError, match="something else"):
+        cli_main.main([])
+
+
+def test_an_interrupt_that_escapes_the_callback_is_kept_not_lost():
+    """A KeyboardInterrupt raised as a ctypes callback is entered escapes its try; ctypes then
+    only reports it to sys.unraisablehook. Inside keeping_interrupts the callback's error
+    keeps it (the next evaluation stops the integrator); other unraisable errors still reach
+    the previous hook, which is back in place afterwards."""
+    import ctypes
+    from kneesim.dynamics.compiled import PythonContactRHS
+
+    rhs = PythonContactRHS.__new__(PythonContactRHS)  # only its error and the hook are used
+    rhs.error = None
+
+    @ctypes.CFUNCTYPE(None)
+    def escapes():
+        raise KeyboardInterrupt
+
+    @ctypes.CFUNCTYPE(None)
+    def fails():
+        raise ValueError("not an interrupt")
+
+    seen, previous = [], sys.unraisablehook
+    sys.unraisablehook = lambda u: seen.append(u.exc_type)
+    try:
+        with rhs.keeping_interrupts():
+            fails()
+            escapes()
+        assert isinstance(rhs.error, KeyboardInterrupt) and seen == [ValueError]
+        with pytest.raises(KeyboardInterrupt):
+            rhs.raise_interrupt()
+        escapes()  # outside the block: the previous hook again
+        assert seen == [ValueError, KeyboardInterrupt]
+    finally:
+        sys.unraisablehook = previous
 
 
 def test_build_surrogate_takes_only_a_finished_run(tmp_path, capsys):

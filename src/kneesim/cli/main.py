@@ -50,6 +50,14 @@ def main(argv: list[str] | None = None) -> int:
         # Ctrl-C: no traceback. Outputs are staged and committed whole (kneesim._output_dir)
         print("\nkneesim: interrupted", file=sys.stderr)
         return 130
+    except SystemError as exc:
+        # Ctrl-C inside a compiled call can arrive wrapped (dynamics.compiled.interrupt_in)
+        from kneesim.dynamics.compiled import interrupt_in
+
+        if interrupt_in(exc) is None:
+            raise
+        print("\nkneesim: interrupted", file=sys.stderr)
+        return 130
 
 
 # Python-API spellings in library messages -> the options that say the same on the command line

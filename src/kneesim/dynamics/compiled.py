@@ -50,9 +50,11 @@ data; see there for the two small formulas it keeps in numpy).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import math
+import sys
 
 import numpy as np
 from numba import carray, cfunc, njit, types
@@ -477,15 +479,58 @@ class PythonContactRHS:
             except BaseException as exc:  # noqa: BLE001 - must not cross the C boundary
                 self.error = exc
                 dy_buf[:] = nan
-            memmove(dyp, dy_addr, nbytes)
+            try:
+                memmove(dyp, dy_addr, nbytes)
+            except BaseException as exc:  # noqa: BLE001 - an interrupt between the lines: dy is made
+                self.error = self.error or exc
+                memmove(dyp, dy_addr, nbytes)
 
         self.callback = RHS_CFUNC_TYPE(rhs)
 
+    @contextlib.contextmanager
+    def keeping_interrupts(self):
+        """While the integrator runs: a Ctrl-C whose ``KeyboardInterrupt`` is raised as the
+        callback is entered (before its ``try``) escapes it, and ``ctypes`` only reports it
+        through ``sys.unraisablehook`` and carries on; this hook, in place for the ``with``
+        block only, keeps such an interrupt in ``error`` instead, so that the next evaluation
+        stops the integrator and :meth:`raise_interrupt` re-raises it. Anything else goes to the
+        hook that was in place."""
+        previous = sys.unraisablehook
+
+        def hook(unraisable):
+            if interrupt_in(unraisable.exc_value) is not None:
+                if self.error is None:
+                    self.error = unraisable.exc_value
+                return
+            previous(unraisable)
+
+        sys.unraisablehook = hook
+        try:
+            yield self
+        finally:
+            sys.unraisablehook = previous
+
     def raise_interrupt(self) -> None:
-        """Re-raise the kept ``error`` if it is an interrupt rather than an ``Exception``
-        (the integrator stopped because the user pressed Ctrl-C, not because it diverged)."""
-        if self.error is not None and not isinstance(self.error, Exception):
-            raise self.error
+        """Re-raise the kept ``error``'s interrupt (:func:`interrupt_in`) if it carries one: the
+        integrator stopped because the user pressed Ctrl-C, not because it diverged."""
+        interrupt = interrupt_in(self.error)
+        if interrupt is not None:
+            raise interrupt
+
+
+def interrupt_in(exc: BaseException | None) -> BaseException | None:
+    """The interrupt (``KeyboardInterrupt``, ``SystemExit``: a ``BaseException`` that is not an
+    ``Exception``) that ``exc`` is or was caused by, else None. Ctrl-C arriving while a numba
+    dispatcher runs Python code of its own (argument typing) can surface as a ``SystemError``
+    ("... returned a result with an exception set") whose cause is the ``KeyboardInterrupt``:
+    still an interrupt, not a failure of the model."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if not isinstance(exc, Exception):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 def python_contact_rhs(model, data: np.ndarray) -> PythonContactRHS:

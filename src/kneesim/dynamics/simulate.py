@@ -37,6 +37,7 @@ finite-difference Jacobian (``jacobian="fd"``, scipy's own).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 import warnings
@@ -144,9 +145,10 @@ class _Radau5Run:
         self.y0 = np.asarray(y0, float)
         # warm-up: compiles (or loads from numba's cache) this right-hand side's integrator
         warm = radau.new_state(0.0, self.y0)
-        radau.integrate(self.rhs, self.data, warm, 0.0, self.args[0], self.args[1], self.args[2],
-                        self.args[3], self.fd_min, self.ybound, jac_theta=self.jac_theta,
-                        second_order=self.second_order)
+        with self._keeping_interrupts():
+            radau.integrate(self.rhs, self.data, warm, 0.0, self.args[0], self.args[1], self.args[2],
+                            self.args[3], self.fd_min, self.ybound, jac_theta=self.jac_theta,
+                            second_order=self.second_order)
         if self._py is not None:
             self._py.raise_interrupt()  # Ctrl-C during the warm-up
         if self._recorder is not None:  # compile the recorder now too (set-up, not run time)
@@ -162,6 +164,11 @@ class _Radau5Run:
 
     def counts(self) -> dict:
         return self._compiled.counts(self.data)
+
+    def _keeping_interrupts(self):
+        """The Python callback's :meth:`PythonContactRHS.keeping_interrupts` (nothing for a
+        compiled contact model, whose integration runs no Python)."""
+        return self._py.keeping_interrupts() if self._py is not None else contextlib.nullcontext()
 
     def contact_evaluations(self) -> int:
         return self.counts()["contact_evaluations"]
@@ -188,9 +195,10 @@ class _Radau5Run:
                 (t_prev - t_start) / cpu_so_far * _CHUNK_CPU_S
             t_stop = min(t_end, t_prev + span)
             c0 = time.process_time()
-            self.status = radau.integrate(self.rhs, self.data, st, t_stop, t_end, rtol, atol,
-                                          max_step, self.fd_min, self.ybound, t_out, y_out,
-                                          self.jac_theta, second_order=self.second_order)
+            with self._keeping_interrupts():
+                self.status = radau.integrate(self.rhs, self.data, st, t_stop, t_end, rtol, atol,
+                                              max_step, self.fd_min, self.ybound, t_out, y_out,
+                                              self.jac_theta, second_order=self.second_order)
             self.integrator_cpu_s += time.process_time() - c0
             if self._py is not None:
                 self._py.raise_interrupt()  # Ctrl-C inside the contact callback: not a divergence
