@@ -332,3 +332,28 @@ def test_losing_contact_is_recorded_alike_on_both_paths():
     np.testing.assert_allclose(fast.loads, slow.loads, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(fast.pose, slow.pose, rtol=1e-12, atol=1e-12)
     assert "the femur left the insert: no contact for" in fast.message
+
+
+def test_a_compiled_rhs_writes_nothing_to_numba_s_disk_cache():
+    """make_compiled_rhs's cfunc closes over the contact function, whose pickle (numba's cache
+    key for a closure) differs in every process: a cached cfunc missed every time and added an
+    entry (~350 kB) to dynamics/__pycache__. It is compiled per process instead."""
+    from pathlib import Path
+
+    cache_dir = Path(compiled.__file__).resolve().parent / "__pycache__"
+
+    def entries():
+        return {p.name: p.stat().st_mtime_ns for p in cache_dir.glob("compiled.make_compiled_rhs*")} \
+            if cache_dir.is_dir() else {}
+
+    before = entries()
+
+    @njit
+    def fresh_spring(pose, cdata, out):  # a contact function no earlier call has seen
+        return compiled.linear_spring_loads_packed(pose, cdata, out)
+
+    rhs = compiled.make_compiled_rhs(fresh_spring)
+    data = compiled.pack_linear_spring(K)
+    assert rhs.address and entries() == before
+    assert compiled.make_compiled_rhs(fresh_spring) is rhs  # memoised in the process
+    del data

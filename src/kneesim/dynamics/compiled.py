@@ -355,10 +355,13 @@ def make_compiled_rhs(contact_loads):
     """A ``cfunc`` right-hand side (:data:`RHS_SIG`) whose contact loads come from the numba
     function ``contact_loads(pose (6,), contact_data (k,), out (6,)) -> bool`` (False = the query
     was outside the model's box; counted in ``H_COUNT``). Non-finite loads make ``dy`` NaN, which
-    the integrator reports as a failure. Memoised per ``contact_loads`` (a compile cache:
-    building the cfunc costs a numba-cache load, ~0.5 s, or a compilation)."""
+    the integrator reports as a failure. Memoised per ``contact_loads`` in the process (the
+    compilation takes ~1.7 s). Not in numba's disk cache: its key hashes the closure's pickle,
+    which holds ``contact_loads``'s per-process dispatcher ids, so every process missed it and
+    added ~350 kB to the cache (unbounded growth of ``__pycache__``, and a longer index to read
+    at every start)."""
 
-    @cfunc(RHS_SIG, cache=True, _nrt=False)
+    @cfunc(RHS_SIG, _nrt=False)
     def rhs(t, yp, dyp, dp):
         n = int(_view(dp, 0, (1,))[0])
         data = _view(dp, 0, (n,))
