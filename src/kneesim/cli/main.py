@@ -46,16 +46,14 @@ def main(argv: list[str] | None = None) -> int:
     except CliError as exc:
         print(f"kneesim: error: {for_command_line(str(exc))}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        # Ctrl-C: no traceback. Outputs are staged and committed whole (kneesim._output_dir)
-        print("\nkneesim: interrupted", file=sys.stderr)
-        return 130
-    except SystemError as exc:
-        # Ctrl-C inside a compiled call can arrive wrapped (dynamics.compiled.interrupt_in)
-        from kneesim.dynamics.compiled import interrupt_in
+    except (KeyboardInterrupt, SystemError) as exc:
+        # Ctrl-C: no traceback. Outputs are staged and committed whole (kneesim._output_dir).
+        # Inside a compiled call it can arrive wrapped in a SystemError (dynamics.compiled.interrupt_in)
+        if isinstance(exc, SystemError):
+            from kneesim.dynamics.compiled import interrupt_in
 
-        if interrupt_in(exc) is None:
-            raise
+            if interrupt_in(exc) is None:
+                raise
         print("\nkneesim: interrupted", file=sys.stderr)
         return 130
 
