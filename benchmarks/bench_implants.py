@@ -3,7 +3,8 @@
 Usage:
     python benchmarks/bench_implants.py [--out DIR] [--implants builtin,dm,ultracongruent,flat,medial-pivot]
                                         [--method refined|seed] [--pipeline two-stage|direct]
-                                        [--workers 2] [--fallback 1]
+                                        [--workers 2] [--fallback 1] [--window-points 250|none]
+                                        [--window-blend-deg 2]
 
 For each implant: ``reproduce`` into OUT/<implant> (finished stages are reused: delete a folder
 for a fresh timing), then one table row: the 24 seed figures as error / bound (< 1 meets it),
@@ -26,7 +27,7 @@ from pathlib import Path
 DM = Path(__file__).resolve().parents[2] / "shared" / "data" / "grand_challenge_dm"
 
 
-def _settings(name: str, method: str, fallback=None, pipeline=None):
+def _settings(name: str, method: str, fallback=None, pipeline=None, refine=None):
     from kneesim.contact.spec import ContactSpec, ImplantSpec
     from kneesim.geometry.parametric import VARIANTS
     from kneesim.study.reproduce import StudySettings
@@ -36,6 +37,8 @@ def _settings(name: str, method: str, fallback=None, pipeline=None):
     build = copy.deepcopy(SEED_METHOD_FIELDS) if method == "seed" else {}
     if pipeline is not None:
         build["pipeline"] = pipeline
+    if refine:
+        build["refine"] = {**(build.get("refine") or {}), **refine}
     if name == "builtin":
         implant = ImplantSpec()
     elif name == "dm":
@@ -75,7 +78,15 @@ def main() -> None:
                     help="the surrogate's load pipeline (default: the build's default)")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--fallback", type=float, default=None, help="also run with the EF fallback at this factor")
+    ap.add_argument("--window-points", default=None,
+                    help="RefineSettings.window_points: an integer, or 'none' for one global model (default: the build's)")
+    ap.add_argument("--window-blend-deg", type=float, default=None, help="RefineSettings.window_blend_deg (deg)")
     args = ap.parse_args()
+    refine = {}
+    if args.window_points is not None:
+        refine["window_points"] = None if args.window_points.lower() == "none" else int(args.window_points)
+    if args.window_blend_deg is not None:
+        refine["window_blend_deg"] = args.window_blend_deg
     from kneesim.study.reproduce import reproduce
 
     rows = []
@@ -84,7 +95,7 @@ def main() -> None:
             print(f"skipping dm: {DM} not found")
             continue
         print(f"== {name}", flush=True)
-        settings = _settings(name, args.method, args.fallback, args.pipeline)
+        settings = _settings(name, args.method, args.fallback, args.pipeline, refine)
         report = reproduce(args.out / name, settings, workers=args.workers, progress=False)
         rows.append(_row(name, report))
     args.out.mkdir(parents=True, exist_ok=True)

@@ -35,6 +35,14 @@ slots by name, ``data[P_...]``):
                         reference-load pose; 0 if no reference load)
 ``P_RATIO_BOX``         offset of the load-ratio box: lower (6), upper (6) of the loads per unit
                         Fy (``SurrogateContactModel.load_ratio_box``), 0 if the model has none
+``P_WINDOWS``           offset of the window block of a windowed direct stage (0: none; then the
+                        stage block at ``P_FORWARD`` gives the six loads):
+                        ``[n_w, input j, blend b, edges (n_w - 1), stage block offsets (n_w),
+                        sd ratios (n_w x 6)]``: window k's stage block alone for
+                        ``edges[k-1] + b <= x_j <= edges[k] - b``, the two neighbours blended by
+                        a C2 smoothstep within ``b`` of an edge (``SurrogateContactModel.windows``);
+                        sd ratios: each window's process sd per output over the global model's
+                        (the fast error estimate, :func:`surrogate_load_variance_packed`)
 stage blocks            ``[m, offset_1 .. offset_m]``: the stage's records, evaluated in order,
                         each giving the next K of the stage's outputs (K = its ``REC_K``).
                         Consecutive models that share one kernel (``kriging_packed.shares_kernel``:
@@ -48,6 +56,7 @@ records                 as :func:`kneesim.surrogate.kriging_packed.pack_kriging_
 ``data[s0+S_W:+6]``     scratch: the forward models' input (the reduced pose, see
                         :meth:`SurrogateContactModel.reduced_pose`)
 ``data[s0+S_OUT:+6]``   scratch: one stage's outputs
+``data[s0+S_OUT2:+6]`` scratch: the second window's outputs where two are blended
 ``data[s0+S_PREDICT:]`` scratch for :func:`~kneesim.surrogate.kriging_packed.predict_record_into`
 ======================  ===================================================================
 
@@ -63,6 +72,7 @@ from numba import njit
 from kneesim.geometry.pose import validate_pose
 from kneesim.surrogate.kriging_packed import (REC_K, REC_LEN, local_variance_record, pack_kriging_group,
                                               predict_record_into, record_scratch_size, shares_kernel)
+from kneesim.surrogate.windows import WINDOW_INPUT
 
 __all__ = ["DIRECT_OUTPUTS", "PACK_MAGIC", "PACK_VERSION", "PackedSurrogate", "pack_surrogate", "reduced_pose_packed",
            "surrogate_load_variance_packed", "surrogate_loads_packed"]
@@ -73,12 +83,14 @@ DIRECT_OUTPUTS = FORWARD_OUTPUTS + LOAD_OUTPUTS  # the direct pipeline: all six 
 REFERENCE_OUTPUTS = ("yt", "xr")  # give the reference-load pose
 
 PACK_MAGIC = 7040627.0  # 0x6B6E73, "kns"
-PACK_VERSION = 5.0  # 5: P_LOADS 0 for the direct pipeline; 4: stage blocks of (group) records
+PACK_VERSION = 6.0  # 6: P_WINDOWS; 5: P_LOADS 0 for the direct pipeline; 4: stage blocks of (group) records
 (P_MAGIC, P_VERSION, P_SCRATCH, P_SCRATCH_LEN, P_LEN, P_FORWARD_BOX, P_INVERSE_BOX, P_FORWARD, P_LOADS,
- P_REF_LOAD, P_REF, P_RATIO_BOX) = range(12)
-_HEADER = 12
+ P_REF_LOAD, P_REF, P_RATIO_BOX, P_WINDOWS) = range(13)
+_HEADER = 13
 BOX_UPPER = 6  # a box block is lower (6), then upper (6): upper[j] at offset BOX_UPPER + j
-S_Z, S_W, S_OUT, S_PREDICT = 0, 6, 12, 18  # scratch offsets: z (6), w (6), stage outputs (6), predictor's
+# scratch offsets: z (6), w (6), stage outputs (6), a second window's outputs (6), predictor's
+S_Z, S_W, S_OUT, S_OUT2, S_PREDICT = 0, 6, 12, 18, 24
+W_COUNT, W_INPUT, W_BLEND, W_EDGES = 0, 1, 2, 3  # window block slots (module docstring)
 _D = 6
 
 
@@ -133,8 +145,16 @@ def pack_surrogate(model) -> np.ndarray:
             pos += rec.size
         blocks.append((slot, index))
         blocks += [(None, rec) for rec in records]
+    all_records = [rec for _, recs in stage_records for rec in recs]
+    windows = getattr(model, "windows", None)
+    if windows is not None:
+        if not direct:
+            raise ValueError("pack_surrogate: flexion windows are for the direct pipeline only")
+        pos, placed, window_records = _pack_windows(model, windows, pos)
+        blocks += placed
+        all_records += window_records
     s0 = pos
-    scratch = S_PREDICT + max(record_scratch_size(rec) for _, recs in stage_records for rec in recs)
+    scratch = S_PREDICT + max(record_scratch_size(rec) for rec in all_records)
     header = np.zeros(_HEADER)
     header[P_MAGIC], header[P_VERSION] = PACK_MAGIC, PACK_VERSION
     header[P_SCRATCH], header[P_SCRATCH_LEN], header[P_LEN] = s0, scratch, s0 + scratch
@@ -150,10 +170,42 @@ def pack_surrogate(model) -> np.ndarray:
     return data
 
 
+def _pack_windows(model, windows, pos: int):
+    """(next free offset, [(header slot or None, array)] the window block, then each window's
+    stage block and records, in placement order from offset ``pos``, [the records]) for
+    ``model.windows`` (module docstring)."""
+    n_w = windows.n_windows
+    block = np.zeros(W_EDGES + (n_w - 1) + n_w + 6 * n_w)
+    pos += block.size
+    placed, all_records = [(P_WINDOWS, block)], []
+    block[W_COUNT], block[W_INPUT], block[W_BLEND] = n_w, WINDOW_INPUT, windows.blend
+    block[W_EDGES : W_EDGES + n_w - 1] = windows.edges
+    global_sd = np.sqrt([model.forward[n].sigma2_ for n in DIRECT_OUTPUTS])
+    for k, models in enumerate(windows.models):
+        records = _stage_records([models[n] for n in DIRECT_OUTPUTS])
+        index = np.zeros(1 + len(records))
+        index[0] = len(records)
+        block[W_EDGES + n_w - 1 + k] = pos
+        pos += index.size
+        for r, rec in enumerate(records):
+            index[1 + r] = pos
+            pos += rec.size
+        placed += [(None, index)] + [(None, rec) for rec in records]
+        all_records += records
+        ratio = np.sqrt([models[n].sigma2_ for n in DIRECT_OUTPUTS]) / global_sd
+        block[W_EDGES + 2 * n_w - 1 + 6 * k : W_EDGES + 2 * n_w - 1 + 6 * (k + 1)] = ratio
+    return pos, placed, all_records
+
+
 @njit(cache=True, _nrt=False)
 def _eval_stage(x, data, slot, scratch, out):
     """The outputs of the stage whose block offset is in data[slot] at x (6,), into out."""
-    b = int(data[slot])
+    _eval_block(x, data, int(data[slot]), scratch, out)
+
+
+@njit(cache=True, _nrt=False)
+def _eval_block(x, data, b, scratch, out):
+    """The outputs of the stage block at offset b at x (6,), into out."""
     pos = 0
     for r in range(int(data[b])):
         o = int(data[b + 1 + r])
@@ -161,6 +213,43 @@ def _eval_stage(x, data, slot, scratch, out):
         k = int(rec[REC_K])
         predict_record_into(x, rec, scratch, out[pos : pos + k])
         pos += k
+
+
+@njit(cache=True, _nrt=False)
+def _window_weight(data, wb, x):
+    """(k, s) at x (6,) for the window block at offset wb: window k, blended with window k + 1
+    by the C2 smoothstep weight s (0: window k alone; windows.window_of is the same rule)."""
+    n_w = int(data[wb + W_COUNT])
+    v = x[int(data[wb + W_INPUT])]
+    b = data[wb + W_BLEND]
+    for k in range(n_w - 1):
+        e = data[wb + W_EDGES + k]
+        if v < e - b:
+            return k, 0.0
+        if v <= e + b:
+            s = min(max((v - (e - b)) / (2.0 * b), 0.0), 1.0)
+            return k, s * s * s * (s * (6.0 * s - 15.0) + 10.0)
+    return n_w - 1, 0.0
+
+
+@njit(cache=True, _nrt=False)
+def _eval_forward(w, data, scratch, out, out2):
+    """The forward (direct: six-load) stage at w (6,) into out; of a windowed model, the
+    window(s) at w's flexion blended (out2 (6,): scratch for the second window)."""
+    wb = int(data[P_WINDOWS])
+    if wb == 0:
+        _eval_stage(w, data, P_FORWARD, scratch, out)
+        return
+    k, s = _window_weight(data, wb, w)
+    first = wb + W_EDGES + int(data[wb + W_COUNT]) - 1  # the windows' stage block offsets
+    if s >= 1.0:
+        _eval_block(w, data, int(data[first + k + 1]), scratch, out)
+        return
+    _eval_block(w, data, int(data[first + k]), scratch, out)
+    if s > 0.0:
+        _eval_block(w, data, int(data[first + k + 1]), scratch, out2)
+        for j in range(6):
+            out[j] += s * (out2[j] - out[j])
 
 
 @njit(cache=True, _nrt=False)
@@ -241,7 +330,7 @@ def surrogate_loads_packed(pose, data, out):
     z, w, stage_out = data[s0 + S_Z : s0 + S_Z + 6], data[s0 + S_W : s0 + S_W + 6], data[s0 + S_OUT : s0 + S_OUT + 6]
     scratch = data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])]
     _reduce_pose(pose, data, z, w, stage_out, scratch)
-    _eval_stage(w, data, P_FORWARD, scratch, stage_out)
+    _eval_forward(w, data, scratch, stage_out, data[s0 + S_OUT2 : s0 + S_OUT2 + 6])
     fy, tx = stage_out[0], stage_out[1]
     rb = int(data[P_RATIO_BOX])
     if rb > 0:  # physical loads (SurrogateContactModel.loads): lift-off, ratios per unit Fy
@@ -274,7 +363,12 @@ def surrogate_loads_packed(pose, data, out):
 def _stage_variance(x, data, slot, m, var):
     """:func:`local_variance_record` of each output of the stage in data[slot] at x (6,), into
     var (the outputs of one group record share one kernel, so one value serves them)."""
-    b = int(data[slot])
+    _block_variance(x, data, int(data[slot]), m, var)
+
+
+@njit(cache=True)
+def _block_variance(x, data, b, m, var):
+    """:func:`_stage_variance` of the stage block at offset b."""
     pos = 0
     for r in range(int(data[b])):
         o = int(data[b + 1 + r])
@@ -289,13 +383,29 @@ def _stage_variance(x, data, slot, m, var):
 def surrogate_load_variance_packed(pose, data, m, out, var):
     """:func:`surrogate_loads_packed` (its loads into out (6,), its return value returned) and
     the local simple-Kriging variance factor of each load's model (-), into var (6,) in load
-    order [Fx, Fy, Fz, Tx, Ty, Tz]: Fy, Tx at the forward models' input, the others at
+    order [Fx, Fy, Fz, Tx, Ty, Tz] (of a windowed model: the squared blend of the windows' sds
+    over the global model's process sd, so that var times its variance is the estimate): Fy, Tx at the forward models' input, the others at
     z = (Fy, Tx, xt, zt, yr, zr) (direct pipeline: all at the forward input), each conditioned on its m most correlated training points
     (:func:`~kneesim.surrogate.kriging_packed.local_variance_record`). Allocates (not for a
     cfunc): the fast error estimate of ``SurrogateContactModel.loads_with_sd``."""
     inside = surrogate_loads_packed(pose, data, out)
     z, w, stage_out, _ = _scratch(data)
-    _stage_variance(w, data, P_FORWARD, m, stage_out)
+    wb = int(data[P_WINDOWS])
+    if wb == 0:
+        _stage_variance(w, data, P_FORWARD, m, stage_out)
+    else:  # the blended windows' sds, relative to the global model's process sd
+        k, s = _window_weight(data, wb, w)
+        n_w = int(data[wb + W_COUNT])
+        ratios = wb + W_EDGES + 2 * n_w - 1
+        sd = np.zeros(6)
+        f = np.empty(6)
+        for kk, weight in ((k, 1.0 - s), (k + 1, s)):
+            if weight > 0.0:
+                _block_variance(w, data, int(data[wb + W_EDGES + n_w - 1 + kk]), m, f)
+                for j in range(6):
+                    sd[j] += weight * data[ratios + 6 * kk + j] * np.sqrt(f[j])
+        for j in range(6):
+            stage_out[j] = sd[j] * sd[j]
     var[1], var[3] = stage_out[0], stage_out[1]
     if int(data[P_LOADS]) > 0:
         _stage_variance(z, data, P_LOADS, m, stage_out)

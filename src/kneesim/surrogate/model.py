@@ -83,19 +83,22 @@ from kneesim.surrogate.compiled import (
     surrogate_loads_packed,
 )
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
+from kneesim.surrogate.windows import ForwardWindows
 
 FORMAT = "kneesim.surrogate"
 # 2: "reference_load"; 3: "load_ratio_box"; 4: "checksums" over every key, every setting stored;
 # 5: the reference-stage models ("yt_ref", "xr_ref", role "reference") stored apart from the
 # inverse ones, and each model's "support" (older files are refused: what they lack would have
 # to be defaulted); 6: each model's "noise_bounds" (Kriging format 3: a nugget estimated as noise);
-# 7: "pipeline" ("two-stage" or "direct": forward models of all six loads)
-FORMAT_VERSION = 7
+# 7: "pipeline" ("two-stage" or "direct": forward models of all six loads); 8: "windows" (null, or
+# the flexion windows' edges and blend; their models "<load>@w<k>", role "window")
+FORMAT_VERSION = 8
 PIPELINES = ("two-stage", "direct")
 INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
 POSE_INPUTS = ("xt", "yt", "zt", "xr", "yr", "zr")
 LOAD_NAMES_6 = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")  # the columns of loads()
 REFERENCE_SUFFIX = "_ref"  # file names of the reference-stage models: yt_ref, xr_ref
+WINDOW_TAG = "@w"  # file names of the flexion windows' models: Fy@w0, ..., Tz@w<n-1>
 LOCAL_SD_NEIGHBOURS = 32  # loads_with_sd: 1.0-1.2x the full sd median on built-in and DM (docs/surrogate.md)
 MODEL_JSON, ARRAYS_NPZ = "model.json", "arrays.npz"
 _TRAIN_KEYS = ("indices", "inputs", "poses", "loads")
@@ -133,13 +136,18 @@ class SurrogateContactModel(ContactModel):
     ``[Fx/Fy, 1, Fz/Fy, Tx/Fy mm, Ty/Fy mm, Tz/Fy mm]`` (:func:`load_ratio_box`); with it,
     ``loads`` returns zeros where ``Fy <= 0`` and clips the ratios (module docstring). None: the
     Kriging predictions as they are.
+    windows: :class:`kneesim.surrogate.windows.ForwardWindows` (direct pipeline only): the six
+    loads are then evaluated from the flexion windows' local models, blended at their edges
+    (``forward`` stays the global fit they were made with: its box is theirs); None: from
+    ``forward``.
 
     ``loads`` writes the scratch area of the model's packed array: one instance is not meant to
     be called from several threads at once (processes are fine: it pickles).
     """
 
     def __init__(self, forward: dict, inverse: dict, meta: dict | None = None, training: dict | None = None,
-                 reference_load=None, load_ratio_box=None, reference: dict | None = None):
+                 reference_load=None, load_ratio_box=None, reference: dict | None = None,
+                 windows: ForwardWindows | None = None):
         direct = [n for n in LOAD_OUTPUTS if n in forward]
         if direct and len(direct) < len(LOAD_OUTPUTS):
             raise ValueError(f"SurrogateContactModel: forward models of {direct} but not of all of {list(LOAD_OUTPUTS)} "
@@ -188,6 +196,16 @@ class SurrogateContactModel(ContactModel):
         inv = list(self.inverse.values()) if direct else [self.inverse[n] for n in LOAD_OUTPUTS]
         self.inverse_box = (np.max([m.lower_ for m in inv], axis=0), np.min([m.upper_ for m in inv], axis=0)) \
             if inv else None
+        if windows is not None:
+            if self.pipeline != "direct":
+                raise ValueError("SurrogateContactModel: flexion windows are for the direct pipeline only")
+            for k, group in enumerate(windows.models):
+                for n, m in group.items():
+                    m._require_fitted()
+                    if not (np.array_equal(m.lower_, self.forward[n].lower_) and np.array_equal(m.upper_, self.forward[n].upper_)):
+                        raise ValueError(f"SurrogateContactModel: window {k}'s model of {n} has another input box than "
+                                         "the global forward model (windows scale their inputs to the global box)")
+        self.windows = windows
         self._packed = pack_surrogate(self)  # what loads() and the compiled simulator evaluate
         self._process_sd = np.sqrt([(self.forward.get(n) or self.inverse[n]).sigma2_ for n in LOAD_NAMES_6])
         self.query_count = 0
@@ -253,7 +271,10 @@ class SurrogateContactModel(ContactModel):
         Z = np.column_stack([L[:, 1], L[:, 3], P[:, 0], P[:, 2], P[:, 4], P[:, 5]])
         sd = np.empty((len(P), 6))
         for col, name in enumerate(LOAD_NAMES_6):
-            if name in self.forward:
+            if self.windows is not None:  # each pose's window(s), blended as loads() blends them
+                sd[:, col] = [sum(weight * float(self.windows.models[k][name].predict_sd(w[None])[0])
+                                  for k, weight in self.windows.weights(w[5])) for w in W]
+            elif name in self.forward:
                 sd[:, col] = self.forward[name].predict_sd(W)
             else:
                 sd[:, col] = self.inverse[name].predict_sd(Z)
@@ -338,9 +359,11 @@ class SurrogateContactModel(ContactModel):
         return np.column_stack([m.predict(X) for m in self.inverse.values()])
 
     def __reduce__(self):
+        windows = None if self.windows is None else (self.windows.edges, self.windows.blend,
+                                                     [_parts(m) for m in self.windows.models])
         return (_from_parts, (_parts(self.forward), _parts(self.inverse), self.meta, self.training,
                               self.reference_load, self.load_ratio_box,
-                              None if self.reference is None else _parts(self.reference)))
+                              None if self.reference is None else _parts(self.reference), windows))
 
 
 def load_ratio_box(loads, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -381,12 +404,16 @@ def _parts(models: dict) -> dict:
 
 
 def _from_parts(forward: dict, inverse: dict, meta: dict, training: dict, reference_load=None,
-                load_ratio_box=None, reference=None) -> SurrogateContactModel:
+                load_ratio_box=None, reference=None, windows=None) -> SurrogateContactModel:
     K = _kriging_module().Kriging
+    if windows is not None:
+        edges, blend, groups = windows
+        windows = ForwardWindows(edges, blend, tuple({n: K.from_dict(d) for n, d in g.items()} for g in groups))
     return SurrogateContactModel({n: K.from_dict(d) for n, d in forward.items()},
                                  {n: K.from_dict(d) for n, d in inverse.items()}, meta, training, reference_load,
                                  load_ratio_box,
-                                 None if reference is None else {n: K.from_dict(d) for n, d in reference.items()})
+                                 None if reference is None else {n: K.from_dict(d) for n, d in reference.items()},
+                                 windows)
 
 
 # ------------------------------------------------------------------------ file format
@@ -437,8 +464,10 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     arrays, models = {}, {}
     reference = {n + REFERENCE_SUFFIX: m for n, m in (model.reference or {}).items()}
+    windows = {f"{n}{WINDOW_TAG}{k}": m for k, group in enumerate(model.windows.models if model.windows else ())
+               for n, m in group.items()}
     for role, group, inputs in (("forward", model.forward, POSE_INPUTS), ("inverse", model.inverse, SAMPLE_NAMES),
-                                ("reference", reference, SAMPLE_NAMES)):
+                                ("reference", reference, SAMPLE_NAMES), ("window", windows, POSE_INPUTS)):
         for name, m in group.items():
             d = m.to_dict()
             scal = {k: v for k, v in d.items() if not isinstance(v, np.ndarray)}
@@ -463,6 +492,7 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
         "pipeline": model.pipeline,
         "reference_load": None if model.reference_load is None else list(model.reference_load),
         "load_ratio_box": None if model.load_ratio_box is None else [b.tolist() for b in model.load_ratio_box],
+        "windows": None if model.windows is None else {"edges": list(model.windows.edges), "blend": model.windows.blend},
         "models": models,
         "training": sorted(k for k in _TRAIN_KEYS if k in model.training),
         "arrays_file": ARRAYS_NPZ, "arrays_sha256": digest,
@@ -476,7 +506,8 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
 
 # ------------------------------------------------------------------ reading, strictly
 # Keys of model.json that are not build metadata (``meta``).
-_RESERVED = ("format", "format_version", "kneesim_version", "pipeline", "reference_load", "load_ratio_box", "models",
+_RESERVED = ("format", "format_version", "kneesim_version", "pipeline", "reference_load", "load_ratio_box", "windows",
+             "models",
              "training", "arrays_file", "arrays_sha256", "checksums", "baseline_equilibrium_machine_q")
 # Every scalar that Kriging.to_dict stores, and its JSON type (numbers: int or float, not bool).
 KRIGING_SCALARS = {
@@ -529,6 +560,10 @@ def _check_document(doc: dict, jpath: Path) -> None:
         ("arrays_sha256", lambda v: isinstance(v, str), "a string"),
         ("checksums", lambda v: isinstance(v, dict), "an object"),
         ("models", lambda v: isinstance(v, dict), "an object of Kriging models by output name"),
+        ("windows", lambda v: v is None or (isinstance(v, dict) and sorted(v) == ["blend", "edges"]
+                                            and isinstance(v["edges"], list) and _numbers(v["edges"], len(v["edges"]))
+                                            and len(v["edges"]) >= 1 and _is(v["blend"], float)),
+         'null or {"edges": [numbers, deg], "blend": number, deg}'),
     )
     for key, ok, what in checks:
         if not ok(doc[key]):
@@ -537,10 +572,14 @@ def _check_document(doc: dict, jpath: Path) -> None:
     direct = doc["pipeline"] == "direct"
     forward_outputs = DIRECT_OUTPUTS if direct else FORWARD_OUTPUTS
     inverse_outputs = REFERENCE_OUTPUTS if direct else INVERSE_OUTPUTS
+    n_windows = 0 if doc["windows"] is None else len(doc["windows"]["edges"]) + 1
+    if n_windows and not direct:
+        raise SurrogateFileError(f"{jpath}: 'windows' given for the {doc['pipeline']} pipeline (direct only)")
+    windowed = tuple(f"{n}{WINDOW_TAG}{k}" for k in range(n_windows) for n in DIRECT_OUTPUTS)
     role_of = ({n: "forward" for n in forward_outputs} | {n: "inverse" for n in inverse_outputs}
-               | {n + REFERENCE_SUFFIX: "reference" for n in REFERENCE_OUTPUTS})
+               | {n + REFERENCE_SUFFIX: "reference" for n in REFERENCE_OUTPUTS} | {n: "window" for n in windowed})
     referenced = tuple(n + REFERENCE_SUFFIX for n in REFERENCE_OUTPUTS) if doc["reference_load"] is not None else ()
-    required = forward_outputs + (() if direct else LOAD_OUTPUTS) + referenced
+    required = forward_outputs + (() if direct else LOAD_OUTPUTS) + referenced + windowed
     stray = [n for n in models if role_of.get(n) == "reference" and not referenced]
     if stray:
         raise SurrogateFileError(f"{jpath}: unexpected key 'models.{stray[0]}' (a reference model without a reference_load)")
@@ -550,14 +589,15 @@ def _check_document(doc: dict, jpath: Path) -> None:
     for name, entry in models.items():
         where = f"models.{name}"
         if name not in role_of:
-            raise SurrogateFileError(f"{jpath}: unexpected key {where!r} (no such output of the "
-                                     f"{doc['pipeline']} pipeline)")
+            why = (f"'windows' has {n_windows} windows" if WINDOW_TAG in name
+                   else f"no such output of the {doc['pipeline']} pipeline")
+            raise SurrogateFileError(f"{jpath}: unexpected key {where!r} ({why})")
         if not isinstance(entry, dict):
             raise bad(where, "an object", entry)
         for key in ("role", "inputs", "scalars", "arrays"):
             if key not in entry:
                 raise SurrogateFileError(f"{jpath}: missing key '{where}.{key}'")
-        inputs = list(POSE_INPUTS if role_of[name] == "forward" else SAMPLE_NAMES)
+        inputs = list(POSE_INPUTS if role_of[name] in ("forward", "window") else SAMPLE_NAMES)
         for key, ok, what in (("role", entry["role"] == role_of[name], repr(role_of[name])),
                               ("inputs", entry["inputs"] == inputs, str(inputs)),
                               ("arrays", isinstance(entry["arrays"], list) and sorted(map(str, entry["arrays"]))
@@ -630,6 +670,7 @@ def load_surrogate(path) -> SurrogateContactModel:
         raise SurrogateFileError(f"{apath}: cannot be read ({exc})") from exc
     K = _kriging_module().Kriging
     forward, inverse, reference = {}, {}, {}
+    groups = [{} for _ in range(0 if doc["windows"] is None else len(doc["windows"]["edges"]) + 1)]
     for name, entry in doc["models"].items():
         d = dict(entry["scalars"])
         for k in entry["arrays"]:
@@ -645,6 +686,9 @@ def load_surrogate(path) -> SurrogateContactModel:
             raise SurrogateFileError(f"{apath}: model {name!r}: {exc}") from exc
         if entry["role"] == "reference":
             reference[name[: -len(REFERENCE_SUFFIX)]] = m
+        elif entry["role"] == "window":
+            load, k = name.split(WINDOW_TAG)
+            groups[int(k)][load] = m
         else:
             (forward if entry["role"] == "forward" else inverse)[name] = m
     training = {}
@@ -655,7 +699,9 @@ def load_surrogate(path) -> SurrogateContactModel:
     meta = {k: v for k, v in doc.items() if k not in _RESERVED or k == "baseline_equilibrium_machine_q"}
     meta.update(format=doc["format"], format_version=version, kneesim_version=doc["kneesim_version"])
     try:
+        windows = None if doc["windows"] is None else ForwardWindows(doc["windows"]["edges"], doc["windows"]["blend"],
+                                                                     tuple(groups))
         return SurrogateContactModel(forward, inverse, meta, training, doc["reference_load"], doc["load_ratio_box"],
-                                     reference or None)
+                                     reference or None, windows)
     except ValueError as exc:
         raise SurrogateFileError(f"{jpath}: {exc}") from exc

@@ -112,7 +112,12 @@ class RefineSettings:
     states can pass while a hypersensitive design's run still misses a figure
     (docs/surrogate.md, "The figures in the stop test"). The figures are then no longer out of sample (the
     baseline's own states are training points already); the EF check at the final model's own
-    states stays the independent one. None: the EF check alone."""
+    states stays the independent one. None: the EF check alone. window_points: with the direct
+    pipeline, every refit also fits the six loads as local models in windows of flexion of about
+    this many training points each, blended over ``2 window_blend_deg`` (deg) at their edges
+    (:mod:`kneesim.surrogate.windows`; what the rounds then simulate, check and keep): a query
+    sums over a window's points instead of all (docs/surrogate.md, "Flexion windows"); None: one
+    global model."""
 
     rounds: int = 6
     baseline_states: int = 100
@@ -130,6 +135,8 @@ class RefineSettings:
     fallback_tolerance: float = 1.0
     fallback_above: float = 10.0
     figure_tolerance: float | None = 1.0
+    window_points: int | None = None
+    window_blend_deg: float = 2.0
 
     def __post_init__(self):
         if int(self.rounds) != self.rounds or self.rounds < 0:
@@ -158,6 +165,10 @@ class RefineSettings:
             raise ValueError(f"RefineSettings: figure_tolerance must be > 0 or None, got {self.figure_tolerance!r}")
         if self.refit_starts is not None and (int(self.refit_starts) != self.refit_starts or self.refit_starts < 1):
             raise ValueError(f"RefineSettings: refit_starts must be an integer >= 1 or None, got {self.refit_starts!r}")
+        if self.window_points is not None and (int(self.window_points) != self.window_points or self.window_points < 50):
+            raise ValueError(f"RefineSettings: window_points must be an integer >= 50 or None, got {self.window_points!r}")
+        if not (np.isfinite(self.window_blend_deg) and self.window_blend_deg > 0):
+            raise ValueError(f"RefineSettings: window_blend_deg must be > 0 deg, got {self.window_blend_deg!r}")
         if self.refit not in REFITS:
             raise ValueError(f"RefineSettings: refit must be one of {REFITS}, got {self.refit!r}")
 
@@ -412,13 +423,48 @@ def _refit(model, training: dict, space, settings: RefineSettings, kw: dict, ext
     if model.reference_load is not None:
         reference = reference_models(inverse, model.meta["build_settings"]["reference_tolerance"])
     reduced = reduce_poses(training["poses"], reference or inverse, model.reference_load)
-    forward = _fit_all(_forward_jobs(reduced, training["loads"], space, model.pipeline == "direct"), model.forward,
-                       settings, kw, executor, chosen)
+    jobs = _forward_jobs(reduced, training["loads"], space, model.pipeline == "direct")
+    forward = _fit_all(jobs, model.forward, settings, kw, executor, chosen)
+    windows = None
+    if settings.window_points is not None and model.pipeline == "direct":
+        windows = _fit_windows(jobs, forward, settings, kw, executor, chosen)
     ratios = None if model.load_ratio_box is None else load_ratio_box(
         training["loads"], model.meta["build_settings"].get("load_ratio_pad") or 0.0)
     meta = {**model.meta, **extra_meta}
     return SurrogateContactModel(forward, inverse, meta, {k: training[k] for k in ("indices", "inputs", "poses", "loads")},
-                                 reference_load=model.reference_load, load_ratio_box=ratios, reference=reference)
+                                 reference_load=model.reference_load, load_ratio_box=ratios, reference=reference,
+                                 windows=windows)
+
+
+def _fit_windows(jobs: dict, forward: dict, settings: RefineSettings, kw: dict, executor, chosen: dict):
+    """The direct stage's flexion windows (:class:`kneesim.surrogate.windows.ForwardWindows`) on
+    the forward ``jobs`` {name: (X, y, options)}, or None if the data make one window: each
+    window's six loads refitted together (cold: its own length scales) with the global fit's
+    correlation, input box, continuations and candidate trends (as :func:`_fit_all`)."""
+    from kneesim.surrogate.compiled import DIRECT_OUTPUTS
+    from kneesim.surrogate.kriging import Kriging
+    from kneesim.surrogate.windows import WINDOW_INPUT, ForwardWindows, window_edges, window_masks
+
+    lead = DIRECT_OUTPUTS[0]
+    X = jobs[lead][0]
+    Y = np.column_stack([jobs[n][1] for n in DIRECT_OUTPUTS])
+    blend = float(settings.window_blend_deg)
+    edges = window_edges(X[:, WINDOW_INPUT], settings.window_points, blend)
+    if not edges:
+        return None
+    shared_trend = int((chosen.get(lead) or {}).get("shared_trend", forward[lead].trend))
+    shared = {"trend": shared_trend, "correlation": forward[lead].correlation,
+              "trends": sorted({forward[n].trend for n in DIRECT_OUTPUTS} | {shared_trend}),
+              "continuations": [jobs[n][2].get("continuation") for n in DIRECT_OUTPUTS],
+              "lead": (chosen.get(lead) or {}).get("shared_lead")}
+    options = {**kw, **{k: v for k, v in jobs[lead][2].items() if k != "continuation"}}
+    tasks = [(X[mask], Y[mask], options, shared) for mask in window_masks(X[:, WINDOW_INPUT], edges, blend)]
+    if executor is None:
+        fitted = [_group_task(*t) for t in tasks]
+    else:
+        fitted = [f.result() for f in [executor.submit(_group_task, *t) for t in tasks]]
+    return ForwardWindows(edges, blend, tuple({n: Kriging.from_dict(d) for n, d in zip(DIRECT_OUTPUTS, dicts)}
+                                              for dicts in fitted))
 
 
 def _fingerprint(model, runs_key: str, settings: RefineSettings) -> str:
