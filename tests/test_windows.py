@@ -14,7 +14,7 @@ from kneesim.surrogate.compiled import DIRECT_OUTPUTS
 from kneesim.surrogate.kriging import Kriging
 from kneesim.surrogate.model import MODEL_JSON, SurrogateContactModel, SurrogateFileError, load_surrogate, save_surrogate
 from kneesim.surrogate.refine import RefineSettings
-from kneesim.surrogate.windows import ForwardWindows, blend_weight, window_edges, window_masks, window_of
+from kneesim.surrogate.windows import FlexionWindows, blend_weight, window_edges, window_masks, window_of
 
 LO = np.array([-4.0, -1.5, -3.0, -2.0, -5.0, 0.0])  # xt, yt, zt mm, xr, yr, zr deg
 HI = np.array([4.0, 0.5, 3.0, 2.0, 5.0, 60.0])
@@ -47,12 +47,12 @@ def pair():
     Y = _true(X)
     forward = _group(X, Y, 0)
     groups = tuple(_group(X[m], Y[m], k + 1) for k, m in enumerate(window_masks(X[:, 5], EDGES, BLEND)))
-    windows = ForwardWindows(EDGES, BLEND, groups)
+    windows = FlexionWindows(EDGES, BLEND, groups)
     return SurrogateContactModel(forward, {}), SurrogateContactModel(forward, {}, windows=windows)
 
 
 def _numpy_blend(model, poses):
-    """The windows' numpy predictions blended by ForwardWindows.weights, in loads() order."""
+    """The windows' numpy predictions blended by FlexionWindows.weights, in loads() order."""
     out = np.zeros((len(poses), 6))
     for i, q in enumerate(poses):
         for k, weight in model.windows.weights(q[5]):
@@ -154,11 +154,11 @@ def test_windows_need_the_global_box_and_apart_edges(pair):
     X = LO + (HI - LO) * np.random.default_rng(6).random((60, 6))
     own_box = {n: Kriging(trend=0, theta=np.full(6, 0.5)).fit(X, _true(X)[:, j]) for j, n in enumerate(DIRECT_OUTPUTS)}
     with pytest.raises(ValueError, match="another input box"):
-        SurrogateContactModel(glob.forward, {}, windows=ForwardWindows((30.0,), 1.0, (own_box, own_box)))
+        SurrogateContactModel(glob.forward, {}, windows=FlexionWindows((30.0,), 1.0, (own_box, own_box)))
     with pytest.raises(ValueError, match="apart"):
-        ForwardWindows((20.0, 22.0), 2.0, model.windows.models)
+        FlexionWindows((20.0, 22.0), 2.0, model.windows.models)
     with pytest.raises(ValueError, match="need 2 edges"):
-        ForwardWindows((20.0,), 2.0, model.windows.models)
+        FlexionWindows((20.0,), 2.0, model.windows.models)
 
 
 def test_edges_split_the_training_points_evenly():
@@ -181,26 +181,80 @@ def test_settings_are_checked():
 
 
 def test_a_refit_makes_the_windows():
-    """refine._fit_windows: one shared-kernel group per window, fitted on the window's points in
-    the global box with the global fit's correlation and candidate trends."""
-    from kneesim.surrogate.refine import _fit_windows
+    """refine._fit_windowed: one shared-kernel group per window, fitted on the window's points
+    in the global box with the global fit's correlation and candidate trends."""
+    from kneesim.surrogate.refine import _fit_windowed
 
     X = LO + (HI - LO) * np.random.default_rng(8).random((150, 6))
     Y = _true(X)
     jobs = {n: (X, Y[:, j], {"bounds": (LO, HI)}) for j, n in enumerate(DIRECT_OUTPUTS)}
     forward = _group(X, Y, 0)
-    settings = RefineSettings(window_points=50, window_blend_deg=2.0)
-    windows = _fit_windows(jobs, forward, settings, {"n_starts": 1, "maxiter": 20}, None, {})
-    assert windows.n_windows == 3 and len(windows.edges) == 2
+    edges = window_edges(X[:, 5], 50, 2.0)
+    assert len(edges) == 2
+    groups = _fit_windowed(jobs, DIRECT_OUTPUTS, forward, edges, 2.0, {"n_starts": 1, "maxiter": 20}, None, {})
+    windows = FlexionWindows(edges, 2.0, tuple(groups))
     for group, mask in zip(windows.models, window_masks(X[:, 5], windows.edges, 2.0)):
         theta = group["Fy"].theta_
         for n, m in group.items():
             np.testing.assert_array_equal(m.X_, X[mask])
             np.testing.assert_array_equal(m.lower_, LO)
             np.testing.assert_array_equal(m.theta_, theta)  # one kernel per window
-            assert m.correlation == "matern52" and m.trend in (1,)
+            assert m.correlation == "matern52" and m.trend == 1
     model = SurrogateContactModel(forward, {}, windows=windows)
     test = LO + (HI - LO) * np.random.default_rng(9).random((50, 6))
     err = np.abs(np.array([model.loads(q) for q in test]) - _true(test)[:, LOAD_ORDER]).max(axis=0)
     assert np.all(err < 0.1 * np.ptp(Y[:, LOAD_ORDER], axis=0))
-    assert _fit_windows(jobs, forward, RefineSettings(window_points=200), {"n_starts": 1}, None, {}) is None
+
+
+SAMPLE_LO = np.array([-3000.0, -2000.0, -4.0, -3.0, -5.0, 0.0])  # Fy N, Tx N·mm, xt, zt mm, yr, zr deg
+SAMPLE_HI = np.array([-100.0, 2000.0, 4.0, 3.0, 5.0, 60.0])
+
+
+def _reference_truth(Z):
+    """Smooth yt (mm), xr (deg) of sample inputs Z (m, 6)."""
+    u = 2 * (Z - SAMPLE_LO) / (SAMPLE_HI - SAMPLE_LO) - 1
+    return np.column_stack([-0.5 + 0.3 * u[:, 0] + 0.1 * np.sin(2 * u[:, 5]), 0.2 * u[:, 1] + 0.05 * u[:, 5] * u[:, 2]])
+
+
+@pytest.fixture(scope="module")
+def referenced(pair):
+    """A windowed model with a reference load and a windowed reference stage."""
+    glob, model = pair
+    Z = SAMPLE_LO + (SAMPLE_HI - SAMPLE_LO) * np.random.default_rng(10).random((200, 6))
+    R = _reference_truth(Z)
+
+    def group(rows, seed):
+        theta = np.linspace(0.6, 1.0, 6)[::-1 if seed % 2 else 1]
+        return {n: Kriging(trend=1, correlation="gaussian", theta=theta, bounds=(SAMPLE_LO, SAMPLE_HI)).fit(Z[rows], R[rows, j])
+                for j, n in enumerate(("yt", "xr"))}
+
+    inverse = group(np.ones(len(Z), bool), 0)
+    ref_windows = FlexionWindows(EDGES, BLEND, tuple(group(m, k + 1) for k, m in enumerate(window_masks(Z[:, 5], EDGES, BLEND))),
+                                 ("yt", "xr"))
+    return SurrogateContactModel(glob.forward, inverse, reference_load=(-1500.0, 100.0), windows=model.windows,
+                                 reference_windows=ref_windows)
+
+
+def test_windowed_reference_stage_gives_the_reduced_pose(referenced, tmp_path):
+    model = referenced
+    poses = LO + (HI - LO) * np.random.default_rng(11).random((60, 6))
+    poses[:30, 5] = np.linspace(17.0, 43.0, 30)
+    Z = np.column_stack([np.full(60, -1500.0), np.full(60, 100.0), poses[:, [0, 2, 4, 5]]])
+    expect = poses.copy()
+    expect[:, 1] -= model.reference_windows.predict("yt", Z)
+    expect[:, 3] -= model.reference_windows.predict("xr", Z)
+    got = np.array([model.reduced_pose(q) for q in poses])
+    np.testing.assert_allclose(got, expect, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(model.reduced_poses(poses), expect, rtol=1e-12, atol=1e-12)
+    loads = np.array([model.loads(q) for q in poses])
+    ref = _numpy_blend(model, expect)  # the forward windows at the reduced pose
+    scale = np.abs(ref).max(axis=0)
+    for j in range(6):
+        np.testing.assert_allclose(loads[:, j], ref[:, j], rtol=1e-9, atol=1e-9 * scale[j])
+    save_surrogate(model, tmp_path / "m")
+    back = load_surrogate(tmp_path / "m")
+    for q in poses[:10]:
+        np.testing.assert_array_equal(back.loads(q), model.loads(q))
+        np.testing.assert_array_equal(pickle.loads(pickle.dumps(model)).loads(q), model.loads(q))
+    with pytest.raises(ValueError, match="reference_windows go with windows"):
+        SurrogateContactModel(model.forward, model.inverse, reference_load=(-1500.0, 100.0), windows=model.windows)

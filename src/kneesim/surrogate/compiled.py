@@ -43,6 +43,8 @@ slots by name, ``data[P_...]``):
                         a C2 smoothstep within ``b`` of an edge (``SurrogateContactModel.windows``);
                         sd ratios: each window's process sd per output over the global model's
                         (the fast error estimate, :func:`surrogate_load_variance_packed`)
+``P_REF_WINDOWS``       offset of the reference stage's window block (the same layout, K = 2,
+                        sd ratios 1), 0 if none: then ``P_REF`` gives yt, xr
 stage blocks            ``[m, offset_1 .. offset_m]``: the stage's records, evaluated in order,
                         each giving the next K of the stage's outputs (K = its ``REC_K``).
                         Consecutive models that share one kernel (``kriging_packed.shares_kernel``:
@@ -85,8 +87,8 @@ REFERENCE_OUTPUTS = ("yt", "xr")  # give the reference-load pose
 PACK_MAGIC = 7040627.0  # 0x6B6E73, "kns"
 PACK_VERSION = 6.0  # 6: P_WINDOWS; 5: P_LOADS 0 for the direct pipeline; 4: stage blocks of (group) records
 (P_MAGIC, P_VERSION, P_SCRATCH, P_SCRATCH_LEN, P_LEN, P_FORWARD_BOX, P_INVERSE_BOX, P_FORWARD, P_LOADS,
- P_REF_LOAD, P_REF, P_RATIO_BOX, P_WINDOWS) = range(13)
-_HEADER = 13
+ P_REF_LOAD, P_REF, P_RATIO_BOX, P_WINDOWS, P_REF_WINDOWS) = range(14)
+_HEADER = 14
 BOX_UPPER = 6  # a box block is lower (6), then upper (6): upper[j] at offset BOX_UPPER + j
 # scratch offsets: z (6), w (6), stage outputs (6), a second window's outputs (6), predictor's
 S_Z, S_W, S_OUT, S_OUT2, S_PREDICT = 0, 6, 12, 18, 24
@@ -150,7 +152,13 @@ def pack_surrogate(model) -> np.ndarray:
     if windows is not None:
         if not direct:
             raise ValueError("pack_surrogate: flexion windows are for the direct pipeline only")
-        pos, placed, window_records = _pack_windows(model, windows, pos)
+        process_sd = np.sqrt([model.forward[n].sigma2_ for n in DIRECT_OUTPUTS])
+        pos, placed, window_records = _pack_windows(P_WINDOWS, windows, DIRECT_OUTPUTS, process_sd, pos)
+        blocks += placed
+        all_records += window_records
+    if model.reference_windows is not None:  # a change of coordinates: no error estimate, ratios 1
+        pos, placed, window_records = _pack_windows(P_REF_WINDOWS, model.reference_windows, REFERENCE_OUTPUTS,
+                                                    None, pos)
         blocks += placed
         all_records += window_records
     s0 = pos
@@ -170,19 +178,21 @@ def pack_surrogate(model) -> np.ndarray:
     return data
 
 
-def _pack_windows(model, windows, pos: int):
-    """(next free offset, [(header slot or None, array)] the window block, then each window's
-    stage block and records, in placement order from offset ``pos``, [the records]) for
-    ``model.windows`` (module docstring)."""
-    n_w = windows.n_windows
-    block = np.zeros(W_EDGES + (n_w - 1) + n_w + 6 * n_w)
+def _pack_windows(slot: int, windows, names, process_sd, pos: int):
+    """(next free offset, [(header slot or None, array)] the window block (for header ``slot``),
+    then each window's stage block and records, in placement order from offset ``pos``, [the
+    records]) for ``windows`` (:class:`~kneesim.surrogate.windows.FlexionWindows` of the
+    outputs ``names``, K of them); process_sd (K,): the global stage's process sds, over which
+    the block's sd ratios are taken (module docstring); None: ratios 1 (a stage with no error
+    estimate)."""
+    n_w, n_k = windows.n_windows, len(names)
+    block = np.zeros(W_EDGES + (n_w - 1) + n_w + n_k * n_w)
     pos += block.size
-    placed, all_records = [(P_WINDOWS, block)], []
+    placed, all_records = [(slot, block)], []
     block[W_COUNT], block[W_INPUT], block[W_BLEND] = n_w, WINDOW_INPUT, windows.blend
     block[W_EDGES : W_EDGES + n_w - 1] = windows.edges
-    global_sd = np.sqrt([model.forward[n].sigma2_ for n in DIRECT_OUTPUTS])
     for k, models in enumerate(windows.models):
-        records = _stage_records([models[n] for n in DIRECT_OUTPUTS])
+        records = _stage_records([models[n] for n in names])
         index = np.zeros(1 + len(records))
         index[0] = len(records)
         block[W_EDGES + n_w - 1 + k] = pos
@@ -192,8 +202,8 @@ def _pack_windows(model, windows, pos: int):
             pos += rec.size
         placed += [(None, index)] + [(None, rec) for rec in records]
         all_records += records
-        ratio = np.sqrt([models[n].sigma2_ for n in DIRECT_OUTPUTS]) / global_sd
-        block[W_EDGES + 2 * n_w - 1 + 6 * k : W_EDGES + 2 * n_w - 1 + 6 * (k + 1)] = ratio
+        ratio = 1.0 if process_sd is None else np.sqrt([models[n].sigma2_ for n in names]) / process_sd
+        block[W_EDGES + 2 * n_w - 1 + n_k * k : W_EDGES + 2 * n_w - 1 + n_k * (k + 1)] = ratio
     return pos, placed, all_records
 
 
@@ -233,22 +243,23 @@ def _window_weight(data, wb, x):
 
 
 @njit(cache=True, _nrt=False)
-def _eval_forward(w, data, scratch, out, out2):
-    """The forward (direct: six-load) stage at w (6,) into out; of a windowed model, the
-    window(s) at w's flexion blended (out2 (6,): scratch for the second window)."""
-    wb = int(data[P_WINDOWS])
+def _eval_windowed(x, data, slot, wslot, scratch, out, out2):
+    """The K outputs of the stage at data[slot] at x (6,) into out; where data[wslot] holds a
+    window block, those of the window(s) at x's flexion instead, blended (out2 (K,): scratch
+    for the second window)."""
+    wb = int(data[wslot])
     if wb == 0:
-        _eval_stage(w, data, P_FORWARD, scratch, out)
+        _eval_stage(x, data, slot, scratch, out)
         return
-    k, s = _window_weight(data, wb, w)
+    k, s = _window_weight(data, wb, x)
     first = wb + W_EDGES + int(data[wb + W_COUNT]) - 1  # the windows' stage block offsets
     if s >= 1.0:
-        _eval_block(w, data, int(data[first + k + 1]), scratch, out)
+        _eval_block(x, data, int(data[first + k + 1]), scratch, out)
         return
-    _eval_block(w, data, int(data[first + k]), scratch, out)
+    _eval_block(x, data, int(data[first + k]), scratch, out)
     if s > 0.0:
-        _eval_block(w, data, int(data[first + k + 1]), scratch, out2)
-        for j in range(6):
+        _eval_block(x, data, int(data[first + k + 1]), scratch, out2)
+        for j in range(out.shape[0]):
             out[j] += s * (out2[j] - out[j])
 
 
@@ -274,16 +285,16 @@ def _within_ratio(value, fy, lo, hi):
 
 
 @njit(cache=True, _nrt=False)
-def _reduce_pose(pose, data, z, w, stage_out, scratch):
+def _reduce_pose(pose, data, z, w, stage_out, scratch, out2):
     """The forward models' input w (6,): ``pose`` with yt and xr measured from the
-    reference-load pose when the model has a reference load (z, stage_out are scratch), else
-    the pose."""
+    reference-load pose when the model has a reference load (z, stage_out, out2 are scratch),
+    else the pose."""
     for j in range(6):
         w[j] = pose[j]
     ref = int(data[P_REF_LOAD])
     if ref > 0:  # forward models take the pose measured from the reference-load pose
         z[0], z[1], z[2], z[3], z[4], z[5] = data[ref], data[ref + 1], pose[0], pose[2], pose[4], pose[5]
-        _eval_stage(z, data, P_REF, scratch, stage_out)
+        _eval_windowed(z, data, P_REF, P_REF_WINDOWS, scratch, stage_out[:2], out2[:2])
         w[1] -= stage_out[0]
         w[3] -= stage_out[1]
 
@@ -304,7 +315,8 @@ def reduced_pose_packed(pose, data, out):
     ``SurrogateContactModel.reduced_pose``); data as for :func:`surrogate_loads_packed`."""
     s0 = int(data[P_SCRATCH])  # the views of _scratch, made here (this function is not counted)
     z, stage_out = data[s0 + S_Z : s0 + S_Z + 6], data[s0 + S_OUT : s0 + S_OUT + 6]
-    _reduce_pose(pose, data, z, out, stage_out, data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])])
+    _reduce_pose(pose, data, z, out, stage_out, data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])],
+                 data[s0 + S_OUT2 : s0 + S_OUT2 + 6])
 
 
 @njit(cache=True, _nrt=False)
@@ -329,8 +341,9 @@ def surrogate_loads_packed(pose, data, out):
     s0 = int(data[P_SCRATCH])  # the views of _scratch, made here (this function is not counted)
     z, w, stage_out = data[s0 + S_Z : s0 + S_Z + 6], data[s0 + S_W : s0 + S_W + 6], data[s0 + S_OUT : s0 + S_OUT + 6]
     scratch = data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])]
-    _reduce_pose(pose, data, z, w, stage_out, scratch)
-    _eval_forward(w, data, scratch, stage_out, data[s0 + S_OUT2 : s0 + S_OUT2 + 6])
+    out2 = data[s0 + S_OUT2 : s0 + S_OUT2 + 6]
+    _reduce_pose(pose, data, z, w, stage_out, scratch, out2)
+    _eval_windowed(w, data, P_FORWARD, P_WINDOWS, scratch, stage_out, out2)
     fy, tx = stage_out[0], stage_out[1]
     rb = int(data[P_RATIO_BOX])
     if rb > 0:  # physical loads (SurrogateContactModel.loads): lift-off, ratios per unit Fy

@@ -31,8 +31,9 @@ __all__ = ["KrigingStack", "local_variance_record", "pack_kriging", "pack_krigin
 #   terms of the highest order of the K), REC_LEN record length, REC_LINEAR extrapolation (1:
 #   linear, 0: raw Kriging predictor), REC_CONTINUATION 1 if a continuation block (per output:
 #   d modes, then d slope limits: Kriging._continuation_codes) ends the record, REC_K K;
-#   then, from _REC_HEADER: lower (d), inv_range (d), w (d), parent (p), var (p), ut (d, n)
-#   row-major, and per output k: beta_k (p; zeros past its own trend's terms), alpha_k (n).
+#   then, from _REC_HEADER: lower (d), inv_range (d), w (d), parent (p), var (p), plen (K: each
+#   output's own trend terms, <= p), ut (d, n) row-major, and per output k: beta_k (p; zeros past
+#   its own trend's plen[k] terms, which the group sums skip), alpha_k (n).
 # w and ut carry the length scales and the correlation's constant: ut[j, i] = w_j u_ij with
 # w_j = c / theta_j, c = sqrt(1/2) (gaussian), 1 (exponential), sqrt(5) (matern52), so that the
 # correlation argument is sum_j (w_j u_j - ut[j, i])^2 (|.| for exponential) with no further
@@ -101,7 +102,8 @@ def pack_kriging_group(models) -> np.ndarray:
     w = _CORR_SCALE[code] / first.theta_
     ut = (first._scaled(first.X_) * w).T
     parent, var = _trend_recursion(exponents)
-    body = [first.lower_, 1.0 / (first.upper_ - first.lower_), w, parent, var, ut.ravel()]
+    plen = np.array([m.beta_.shape[0] for m in models], dtype=float)
+    body = [first.lower_, 1.0 / (first.upper_ - first.lower_), w, parent, var, plen, ut.ravel()]
     for m in models:
         beta = np.zeros(p)
         beta[: m.beta_.shape[0]] = m.beta_
@@ -278,7 +280,7 @@ def _predict_scaled_gradient(u, query, rec, scratch, grad, k):
     w = rec[o + 2 * d : o + 3 * d]
     o += 3 * d
     parent, var = rec[o : o + p], rec[o + p : o + 2 * p]
-    o += 2 * p
+    o += 2 * p + int(rec[REC_K])
     ut = rec[o : o + d * n]
     o += d * n + k * (p + n)
     beta = rec[o : o + p]
@@ -460,7 +462,8 @@ def _predict_scaled(u, rec, scratch, out):
     w = rec[o + 2 * d : o + 3 * d]  # after lower (d), inv_range (d): used by predict_record
     o += 3 * d
     parent, var = rec[o : o + p], rec[o + p : o + 2 * p]
-    o += 2 * p
+    plen = rec[o + 2 * p : o + 2 * p + n_out]
+    o += 2 * p + n_out
     ut = rec[o : o + d * n]
     o += d * n  # then per output: beta (p), alpha (n)
     s = scratch[:n]  # the kernel vector (groups, general d)
@@ -511,9 +514,9 @@ def _predict_scaled(u, rec, scratch, out):
                 beta = rec[o + k * step : o + k * step + p]
                 if k == 0:
                     out[0] = sums[0] + _trend_value(c, beta, parent, var, basis)
-                else:  # the basis is the one output 0's _trend_value wrote
+                else:  # the basis is the one output 0's _trend_value wrote; beta is 0 past plen[k]
                     acc = sums[k]
-                    for m in range(p):
+                    for m in range(int(plen[k])):
                         acc += beta[m] * basis[m]
                     out[k] = acc
             return
@@ -613,7 +616,7 @@ def local_variance_record(x, rec, m):
     p = int(rec[REC_P])
     o = _REC_HEADER
     lower, inv_range, w = rec[o : o + d], rec[o + d : o + 2 * d], rec[o + 2 * d : o + 3 * d]
-    o += 3 * d + 2 * p
+    o += 3 * d + 2 * p + int(rec[REC_K])
     ut = rec[o : o + d * n]
     u = np.empty(d)
     for j in range(d):

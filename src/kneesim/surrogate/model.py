@@ -83,7 +83,7 @@ from kneesim.surrogate.compiled import (
     surrogate_loads_packed,
 )
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
-from kneesim.surrogate.windows import ForwardWindows
+from kneesim.surrogate.windows import FlexionWindows
 
 FORMAT = "kneesim.surrogate"
 # 2: "reference_load"; 3: "load_ratio_box"; 4: "checksums" over every key, every setting stored;
@@ -91,7 +91,8 @@ FORMAT = "kneesim.surrogate"
 # inverse ones, and each model's "support" (older files are refused: what they lack would have
 # to be defaulted); 6: each model's "noise_bounds" (Kriging format 3: a nugget estimated as noise);
 # 7: "pipeline" ("two-stage" or "direct": forward models of all six loads); 8: "windows" (null, or
-# the flexion windows' edges and blend; their models "<load>@w<k>", role "window")
+# the flexion windows' edges and blend; their models "<load>@w<k>", role "window", and, with a
+# reference load, "yt_ref@w<k>", "xr_ref@w<k>", role "reference_window")
 FORMAT_VERSION = 8
 PIPELINES = ("two-stage", "direct")
 INVERSE_OUTPUTS = OUTPUT_NAMES  # Fx, Fz, Ty, Tz, yt, xr
@@ -136,10 +137,12 @@ class SurrogateContactModel(ContactModel):
     ``[Fx/Fy, 1, Fz/Fy, Tx/Fy mm, Ty/Fy mm, Tz/Fy mm]`` (:func:`load_ratio_box`); with it,
     ``loads`` returns zeros where ``Fy <= 0`` and clips the ratios (module docstring). None: the
     Kriging predictions as they are.
-    windows: :class:`kneesim.surrogate.windows.ForwardWindows` (direct pipeline only): the six
+    windows: :class:`kneesim.surrogate.windows.FlexionWindows` (direct pipeline only): the six
     loads are then evaluated from the flexion windows' local models, blended at their edges
     (``forward`` stays the global fit they were made with: its box is theirs); None: from
-    ``forward``.
+    ``forward``. reference_windows: with ``windows`` and a ``reference_load`` (then required),
+    the reference stage's yt, xr in the same windows (outputs ``("yt", "xr")``), which then
+    give the reduced pose instead of ``reference``.
 
     ``loads`` writes the scratch area of the model's packed array: one instance is not meant to
     be called from several threads at once (processes are fine: it pickles).
@@ -147,7 +150,7 @@ class SurrogateContactModel(ContactModel):
 
     def __init__(self, forward: dict, inverse: dict, meta: dict | None = None, training: dict | None = None,
                  reference_load=None, load_ratio_box=None, reference: dict | None = None,
-                 windows: ForwardWindows | None = None):
+                 windows: FlexionWindows | None = None, reference_windows: FlexionWindows | None = None):
         direct = [n for n in LOAD_OUTPUTS if n in forward]
         if direct and len(direct) < len(LOAD_OUTPUTS):
             raise ValueError(f"SurrogateContactModel: forward models of {direct} but not of all of {list(LOAD_OUTPUTS)} "
@@ -205,7 +208,23 @@ class SurrogateContactModel(ContactModel):
                     if not (np.array_equal(m.lower_, self.forward[n].lower_) and np.array_equal(m.upper_, self.forward[n].upper_)):
                         raise ValueError(f"SurrogateContactModel: window {k}'s model of {n} has another input box than "
                                          "the global forward model (windows scale their inputs to the global box)")
+        for k, group in enumerate(reference_windows.models if reference_windows is not None else ()):
+            for n, m in group.items():
+                ref = (self.reference or self.inverse)[n]
+                if not (np.array_equal(m.lower_, ref.lower_) and np.array_equal(m.upper_, ref.upper_)):
+                    raise ValueError(f"SurrogateContactModel: reference window {k}'s model of {n} has another input box "
+                                     "than the global reference model")
+        if (reference_windows is not None) != (windows is not None and self.reference_load is not None):
+            raise ValueError("SurrogateContactModel: reference_windows go with windows and a reference_load (both or "
+                             f"neither), got windows={windows is not None}, reference_load={self.reference_load}, "
+                             f"reference_windows={reference_windows is not None}")
+        if reference_windows is not None and (reference_windows.edges != windows.edges
+                                              or reference_windows.blend != windows.blend
+                                              or reference_windows.outputs != REFERENCE_OUTPUTS):
+            raise ValueError("SurrogateContactModel: reference_windows must have the windows' edges and blend and the "
+                             f"outputs {REFERENCE_OUTPUTS}")
         self.windows = windows
+        self.reference_windows = reference_windows
         self._packed = pack_surrogate(self)  # what loads() and the compiled simulator evaluate
         self._process_sd = np.sqrt([(self.forward.get(n) or self.inverse[n]).sigma2_ for n in LOAD_NAMES_6])
         self.query_count = 0
@@ -241,7 +260,7 @@ class SurrogateContactModel(ContactModel):
 
     def reduced_poses(self, poses) -> np.ndarray:
         """:meth:`reduced_pose` of many poses (m, 6) at once (vectorised predict)."""
-        return reduce_poses(poses, self.reference, self.reference_load)
+        return reduce_poses(poses, self.reference, self.reference_load, self.reference_windows)
 
     def loads(self, pose) -> np.ndarray:
         """Loads (6,) [Fx, Fy, Fz N, Tx, Ty, Tz N·mm] at ``pose`` (6,) [xt, yt, zt mm, xr, yr, zr deg]."""
@@ -359,11 +378,13 @@ class SurrogateContactModel(ContactModel):
         return np.column_stack([m.predict(X) for m in self.inverse.values()])
 
     def __reduce__(self):
-        windows = None if self.windows is None else (self.windows.edges, self.windows.blend,
-                                                     [_parts(m) for m in self.windows.models])
+        def parts(w):
+            return None if w is None else (w.edges, w.blend, [_parts(m) for m in w.models], w.outputs)
+
         return (_from_parts, (_parts(self.forward), _parts(self.inverse), self.meta, self.training,
                               self.reference_load, self.load_ratio_box,
-                              None if self.reference is None else _parts(self.reference), windows))
+                              None if self.reference is None else _parts(self.reference), parts(self.windows),
+                              parts(self.reference_windows)))
 
 
 def load_ratio_box(loads, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -385,15 +406,20 @@ def load_ratio_box(loads, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def reduce_poses(poses, reference: dict, reference_load) -> np.ndarray:
+def reduce_poses(poses, reference: dict, reference_load, windows: FlexionWindows | None = None) -> np.ndarray:
     """Poses (m, 6) [mm, deg] with ``yt`` and ``xr`` measured from the reference-load pose:
     ``reference["yt"]`` and ``reference["xr"]`` (fitted Kriging of the sample inputs) evaluated
-    at ``(Fy_ref, Tx_ref, xt, zt, yr, zr)``. ``reference_load`` None: the poses unchanged (a copy)."""
+    at ``(Fy_ref, Tx_ref, xt, zt, yr, zr)``, or, given ``windows`` (the reference stage's), their
+    blend (``FlexionWindows.predict``). ``reference_load`` None: the poses unchanged (a copy)."""
     P = np.array(np.atleast_2d(poses), dtype=np.float64)
     if reference_load is None:
         return P
     Z = np.column_stack([np.full(len(P), reference_load[0]), np.full(len(P), reference_load[1]),
                          P[:, 0], P[:, 2], P[:, 4], P[:, 5]])
+    if windows is not None:
+        P[:, 1] -= windows.predict("yt", Z)
+        P[:, 3] -= windows.predict("xr", Z)
+        return P
     P[:, 1] -= reference["yt"].predict(Z)
     P[:, 3] -= reference["xr"].predict(Z)
     return P
@@ -404,16 +430,20 @@ def _parts(models: dict) -> dict:
 
 
 def _from_parts(forward: dict, inverse: dict, meta: dict, training: dict, reference_load=None,
-                load_ratio_box=None, reference=None, windows=None) -> SurrogateContactModel:
+                load_ratio_box=None, reference=None, windows=None, reference_windows=None) -> SurrogateContactModel:
     K = _kriging_module().Kriging
-    if windows is not None:
-        edges, blend, groups = windows
-        windows = ForwardWindows(edges, blend, tuple({n: K.from_dict(d) for n, d in g.items()} for g in groups))
+
+    def made(w):
+        if w is None:
+            return None
+        edges, blend, groups, outputs = w
+        return FlexionWindows(edges, blend, tuple({n: K.from_dict(d) for n, d in g.items()} for g in groups), outputs)
+
     return SurrogateContactModel({n: K.from_dict(d) for n, d in forward.items()},
                                  {n: K.from_dict(d) for n, d in inverse.items()}, meta, training, reference_load,
                                  load_ratio_box,
                                  None if reference is None else {n: K.from_dict(d) for n, d in reference.items()},
-                                 windows)
+                                 made(windows), made(reference_windows))
 
 
 # ------------------------------------------------------------------------ file format
@@ -466,8 +496,12 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
     reference = {n + REFERENCE_SUFFIX: m for n, m in (model.reference or {}).items()}
     windows = {f"{n}{WINDOW_TAG}{k}": m for k, group in enumerate(model.windows.models if model.windows else ())
                for n, m in group.items()}
+    ref_windows = {f"{n}{REFERENCE_SUFFIX}{WINDOW_TAG}{k}": m
+                   for k, group in enumerate(model.reference_windows.models if model.reference_windows else ())
+                   for n, m in group.items()}
     for role, group, inputs in (("forward", model.forward, POSE_INPUTS), ("inverse", model.inverse, SAMPLE_NAMES),
-                                ("reference", reference, SAMPLE_NAMES), ("window", windows, POSE_INPUTS)):
+                                ("reference", reference, SAMPLE_NAMES), ("window", windows, POSE_INPUTS),
+                                ("reference_window", ref_windows, SAMPLE_NAMES)):
         for name, m in group.items():
             d = m.to_dict()
             scal = {k: v for k, v in d.items() if not isinstance(v, np.ndarray)}
@@ -576,10 +610,13 @@ def _check_document(doc: dict, jpath: Path) -> None:
     if n_windows and not direct:
         raise SurrogateFileError(f"{jpath}: 'windows' given for the {doc['pipeline']} pipeline (direct only)")
     windowed = tuple(f"{n}{WINDOW_TAG}{k}" for k in range(n_windows) for n in DIRECT_OUTPUTS)
+    ref_windowed = tuple(f"{n}{REFERENCE_SUFFIX}{WINDOW_TAG}{k}" for k in range(n_windows) for n in REFERENCE_OUTPUTS) \
+        if doc["reference_load"] is not None else ()
     role_of = ({n: "forward" for n in forward_outputs} | {n: "inverse" for n in inverse_outputs}
-               | {n + REFERENCE_SUFFIX: "reference" for n in REFERENCE_OUTPUTS} | {n: "window" for n in windowed})
+               | {n + REFERENCE_SUFFIX: "reference" for n in REFERENCE_OUTPUTS} | {n: "window" for n in windowed}
+               | {n: "reference_window" for n in ref_windowed})
     referenced = tuple(n + REFERENCE_SUFFIX for n in REFERENCE_OUTPUTS) if doc["reference_load"] is not None else ()
-    required = forward_outputs + (() if direct else LOAD_OUTPUTS) + referenced + windowed
+    required = forward_outputs + (() if direct else LOAD_OUTPUTS) + referenced + windowed + ref_windowed
     stray = [n for n in models if role_of.get(n) == "reference" and not referenced]
     if stray:
         raise SurrogateFileError(f"{jpath}: unexpected key 'models.{stray[0]}' (a reference model without a reference_load)")
@@ -671,6 +708,7 @@ def load_surrogate(path) -> SurrogateContactModel:
     K = _kriging_module().Kriging
     forward, inverse, reference = {}, {}, {}
     groups = [{} for _ in range(0 if doc["windows"] is None else len(doc["windows"]["edges"]) + 1)]
+    ref_groups = [{} for _ in groups]
     for name, entry in doc["models"].items():
         d = dict(entry["scalars"])
         for k in entry["arrays"]:
@@ -689,6 +727,9 @@ def load_surrogate(path) -> SurrogateContactModel:
         elif entry["role"] == "window":
             load, k = name.split(WINDOW_TAG)
             groups[int(k)][load] = m
+        elif entry["role"] == "reference_window":
+            out, k = name.split(WINDOW_TAG)
+            ref_groups[int(k)][out[: -len(REFERENCE_SUFFIX)]] = m
         else:
             (forward if entry["role"] == "forward" else inverse)[name] = m
     training = {}
@@ -699,9 +740,13 @@ def load_surrogate(path) -> SurrogateContactModel:
     meta = {k: v for k, v in doc.items() if k not in _RESERVED or k == "baseline_equilibrium_machine_q"}
     meta.update(format=doc["format"], format_version=version, kneesim_version=doc["kneesim_version"])
     try:
-        windows = None if doc["windows"] is None else ForwardWindows(doc["windows"]["edges"], doc["windows"]["blend"],
-                                                                     tuple(groups))
+        windows = ref_windows = None
+        if doc["windows"] is not None:
+            windows = FlexionWindows(doc["windows"]["edges"], doc["windows"]["blend"], tuple(groups))
+            if doc["reference_load"] is not None:
+                ref_windows = FlexionWindows(doc["windows"]["edges"], doc["windows"]["blend"], tuple(ref_groups),
+                                             REFERENCE_OUTPUTS)
         return SurrogateContactModel(forward, inverse, meta, training, doc["reference_load"], doc["load_ratio_box"],
-                                     reference or None, windows)
+                                     reference or None, windows, ref_windows)
     except ValueError as exc:
         raise SurrogateFileError(f"{jpath}: {exc}") from exc

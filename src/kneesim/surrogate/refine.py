@@ -412,59 +412,70 @@ def _fit_all(jobs: dict, old: dict, settings: RefineSettings, kw: dict, executor
 
 
 def _refit(model, training: dict, space, settings: RefineSettings, kw: dict, extra_meta: dict, executor=None):
-    """The surrogate refitted on ``training`` with each model's (trend, correlation) kept."""
+    """The surrogate refitted on ``training`` with each model's (trend, correlation) kept; with
+    ``settings.window_points`` (direct pipeline), its flexion windows too: the reference
+    stage's first (the reduced pose the forward models are fitted in is then theirs), then the
+    six loads'."""
     from kneesim.surrogate.build import _forward_jobs, _inverse_jobs, reference_models
+    from kneesim.surrogate.compiled import DIRECT_OUTPUTS, REFERENCE_OUTPUTS
     from kneesim.surrogate.model import SurrogateContactModel, load_ratio_box, reduce_poses
+    from kneesim.surrogate.windows import WINDOW_INPUT, FlexionWindows, window_edges
 
     inv_jobs = {n: j for n, j in _inverse_jobs(training, space).items() if n in model.inverse}
     chosen = model.meta.get("chosen") or {}
     inverse = _fit_all(inv_jobs, model.inverse, settings, kw, executor, chosen)
     reference = None
+    tolerance = model.meta["build_settings"]["reference_tolerance"]
     if model.reference_load is not None:
-        reference = reference_models(inverse, model.meta["build_settings"]["reference_tolerance"])
-    reduced = reduce_poses(training["poses"], reference or inverse, model.reference_load)
+        reference = reference_models(inverse, tolerance)
+    edges = ()
+    if settings.window_points is not None and model.pipeline == "direct":
+        edges = window_edges(training["poses"][:, WINDOW_INPUT], settings.window_points, settings.window_blend_deg)
+    blend = float(settings.window_blend_deg)
+    ref_windows = None
+    if edges and model.reference_load is not None:
+        groups = _fit_windowed(inv_jobs, REFERENCE_OUTPUTS, inverse, edges, blend, kw, executor, chosen)
+        if tolerance is not None:
+            groups = [reference_models(g, tolerance) for g in groups]
+        ref_windows = FlexionWindows(edges, blend, tuple(groups), REFERENCE_OUTPUTS)
+    reduced = reduce_poses(training["poses"], reference or inverse, model.reference_load, ref_windows)
     jobs = _forward_jobs(reduced, training["loads"], space, model.pipeline == "direct")
     forward = _fit_all(jobs, model.forward, settings, kw, executor, chosen)
     windows = None
-    if settings.window_points is not None and model.pipeline == "direct":
-        windows = _fit_windows(jobs, forward, settings, kw, executor, chosen)
+    if edges:
+        windows = FlexionWindows(edges, blend, tuple(_fit_windowed(jobs, DIRECT_OUTPUTS, forward, edges, blend, kw,
+                                                                   executor, chosen)))
     ratios = None if model.load_ratio_box is None else load_ratio_box(
         training["loads"], model.meta["build_settings"].get("load_ratio_pad") or 0.0)
     meta = {**model.meta, **extra_meta}
     return SurrogateContactModel(forward, inverse, meta, {k: training[k] for k in ("indices", "inputs", "poses", "loads")},
                                  reference_load=model.reference_load, load_ratio_box=ratios, reference=reference,
-                                 windows=windows)
+                                 windows=windows, reference_windows=ref_windows)
 
 
-def _fit_windows(jobs: dict, forward: dict, settings: RefineSettings, kw: dict, executor, chosen: dict):
-    """The direct stage's flexion windows (:class:`kneesim.surrogate.windows.ForwardWindows`) on
-    the forward ``jobs`` {name: (X, y, options)}, or None if the data make one window: each
-    window's six loads refitted together (cold: its own length scales) with the global fit's
-    correlation, input box, continuations and candidate trends (as :func:`_fit_all`)."""
-    from kneesim.surrogate.compiled import DIRECT_OUTPUTS
+def _fit_windowed(jobs: dict, names, fitted: dict, edges, blend: float, kw: dict, executor, chosen: dict) -> list:
+    """[{name: Kriging}] per flexion window (:mod:`kneesim.surrogate.windows`): the outputs
+    ``names`` of ``jobs`` {name: (X, y, options)} refitted together on each window's points
+    (cold: their own length scales), with the global fit's (``fitted``) correlation, input box,
+    continuations and candidate trends (as :func:`_fit_all`)."""
     from kneesim.surrogate.kriging import Kriging
-    from kneesim.surrogate.windows import WINDOW_INPUT, ForwardWindows, window_edges, window_masks
+    from kneesim.surrogate.windows import WINDOW_INPUT, window_masks
 
-    lead = DIRECT_OUTPUTS[0]
+    lead = names[0]
     X = jobs[lead][0]
-    Y = np.column_stack([jobs[n][1] for n in DIRECT_OUTPUTS])
-    blend = float(settings.window_blend_deg)
-    edges = window_edges(X[:, WINDOW_INPUT], settings.window_points, blend)
-    if not edges:
-        return None
-    shared_trend = int((chosen.get(lead) or {}).get("shared_trend", forward[lead].trend))
-    shared = {"trend": shared_trend, "correlation": forward[lead].correlation,
-              "trends": sorted({forward[n].trend for n in DIRECT_OUTPUTS} | {shared_trend}),
-              "continuations": [jobs[n][2].get("continuation") for n in DIRECT_OUTPUTS],
+    Y = np.column_stack([jobs[n][1] for n in names])
+    shared_trend = int((chosen.get(lead) or {}).get("shared_trend", fitted[lead].trend))
+    shared = {"trend": shared_trend, "correlation": fitted[lead].correlation,
+              "trends": sorted({fitted[n].trend for n in names} | {shared_trend}),
+              "continuations": [jobs[n][2].get("continuation") for n in names],
               "lead": (chosen.get(lead) or {}).get("shared_lead")}
     options = {**kw, **{k: v for k, v in jobs[lead][2].items() if k != "continuation"}}
     tasks = [(X[mask], Y[mask], options, shared) for mask in window_masks(X[:, WINDOW_INPUT], edges, blend)]
     if executor is None:
-        fitted = [_group_task(*t) for t in tasks]
+        fitted_dicts = [_group_task(*t) for t in tasks]
     else:
-        fitted = [f.result() for f in [executor.submit(_group_task, *t) for t in tasks]]
-    return ForwardWindows(edges, blend, tuple({n: Kriging.from_dict(d) for n, d in zip(DIRECT_OUTPUTS, dicts)}
-                                              for dicts in fitted))
+        fitted_dicts = [f.result() for f in [executor.submit(_group_task, *t) for t in tasks]]
+    return [{n: Kriging.from_dict(d) for n, d in zip(names, dicts)} for dicts in fitted_dicts]
 
 
 def _fingerprint(model, runs_key: str, settings: RefineSettings) -> str:

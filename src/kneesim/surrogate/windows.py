@@ -1,15 +1,16 @@
-"""Flexion windows: the direct stage's six loads as local Kriging models, one per window of
-flexion, blended where windows meet.
+"""Flexion windows: the direct stage's six loads, and the reference stage's yt, xr, as local
+Kriging models, one per window of flexion, blended where windows meet.
 
 One job: choose the windows from a training set (:func:`window_edges`, :func:`window_masks`)
-and hold their models (:class:`ForwardWindows`; fitted by the refinement's refit,
-:mod:`kneesim.surrogate.refine`, one shared-kernel group per window), which
+and hold their models (:class:`FlexionWindows`; fitted by the refinement's refit,
+:mod:`kneesim.surrogate.refine`, one shared-kernel group per window and stage), which
 :class:`kneesim.surrogate.model.SurrogateContactModel` evaluates (packed:
 :mod:`kneesim.surrogate.compiled`).
 
 Why: a global model's query sums over every training point (the kernel's length scales span the
 box, so none can be skipped), and that sum is the surrogate simulation's cost (issue 12,
-docs/performance.md). A gait cycle's loads change most with flexion (the shortest length scale
+docs/performance.md); on DM and the flat design the reference stage (the reduced pose's change
+of coordinates) keeps most of the points too (1311 of 1471, 1008 of 1660). A gait cycle's loads change most with flexion (the shortest length scale
 of the fitted kernels), so a model of the points within a window of flexion, fitted with its own
 length scales and trends, predicts as well inside it and sums over a fraction of the points.
 Between windows the two neighbours' predictions are blended by a C2 smoothstep over
@@ -27,42 +28,47 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ForwardWindows", "WINDOW_INPUT", "blend_weight", "window_edges", "window_masks", "window_of"]
+__all__ = ["FlexionWindows", "WINDOW_INPUT", "blend_weight", "window_edges", "window_masks", "window_of"]
 
-WINDOW_INPUT = 5  # the window coordinate: flexion zr (deg), input 5 of the reduced pose
-_OUTPUTS = ("Fy", "Tx", "Fx", "Fz", "Ty", "Tz")  # compiled.DIRECT_OUTPUTS (no upward import)
+# the window coordinate: flexion zr (deg), input 5 of both the reduced pose (forward stage) and
+# the sample inputs (Fy, Tx, xt, zt, yr, zr) (reference stage)
+WINDOW_INPUT = 5
 
 
 @dataclass(frozen=True)
-class ForwardWindows:
-    """Local models of the direct stage.
+class FlexionWindows:
+    """Local models of one stage.
 
     edges: (n_w - 1,) increasing window edges in flexion zr (deg); blend: half-width (deg) of
     the band around each edge where the two neighbours are blended (> 0); models: n_w dicts
-    {load name: fitted Kriging of the reduced pose} with the six direct outputs, each window's
-    models sharing one kernel (``kriging.fit_shared``)."""
+    {output name: fitted Kriging}, each with every name of ``outputs`` (the direct stage's six
+    loads of the reduced pose, or the reference stage's yt, xr of the sample inputs), each
+    window's models sharing one kernel (``kriging.fit_shared``); input ``WINDOW_INPUT`` is
+    flexion zr (deg) in both."""
 
     edges: tuple
     blend: float
     models: tuple
+    outputs: tuple = ("Fy", "Tx", "Fx", "Fz", "Ty", "Tz")
 
     def __post_init__(self):
         edges = tuple(float(e) for e in self.edges)
         object.__setattr__(self, "edges", edges)
         object.__setattr__(self, "blend", float(self.blend))
         object.__setattr__(self, "models", tuple(dict(m) for m in self.models))
+        object.__setattr__(self, "outputs", tuple(self.outputs))
         if len(self.models) != len(edges) + 1:
-            raise ValueError(f"ForwardWindows: {len(self.models)} windows need {len(self.models) - 1} edges, "
+            raise ValueError(f"FlexionWindows: {len(self.models)} windows need {len(self.models) - 1} edges, "
                              f"got {len(edges)}")
         if not (np.isfinite(self.blend) and self.blend > 0):
-            raise ValueError(f"ForwardWindows: blend must be > 0 deg, got {self.blend!r}")
+            raise ValueError(f"FlexionWindows: blend must be > 0 deg, got {self.blend!r}")
         if any(not np.isfinite(e) for e in edges) or any(b - a < 2 * self.blend for a, b in zip(edges, edges[1:])):
-            raise ValueError(f"ForwardWindows: edges {edges} must be finite and at least 2 x blend = "
+            raise ValueError(f"FlexionWindows: edges {edges} must be finite and at least 2 x blend = "
                              f"{2 * self.blend} deg apart (blend bands may not overlap)")
         for k, m in enumerate(self.models):
-            missing = [n for n in _OUTPUTS if n not in m]
+            missing = [n for n in self.outputs if n not in m]
             if missing:
-                raise ValueError(f"ForwardWindows: window {k} has no model of {missing}")
+                raise ValueError(f"FlexionWindows: window {k} has no model of {missing}")
 
     @property
     def n_windows(self) -> int:
@@ -77,6 +83,22 @@ class ForwardWindows:
         if s >= 1.0:
             return [(k + 1, 1.0)]
         return [(k, 1.0 - s), (k + 1, s)]
+
+    def predict(self, name: str, X) -> np.ndarray:
+        """Output ``name``'s blended prediction (m,) at inputs X (m, d) (numpy ``Kriging.predict``
+        of the window(s) at each row's flexion ``X[:, WINDOW_INPUT]``; the compiled evaluation's
+        reference)."""
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        weight = np.zeros((len(X), self.n_windows))
+        for i, zr in enumerate(X[:, WINDOW_INPUT]):
+            for k, w in self.weights(zr):
+                weight[i, k] = w
+        out = np.zeros(len(X))
+        for k in range(self.n_windows):
+            rows = weight[:, k] > 0
+            if rows.any():
+                out[rows] += weight[rows, k] * self.models[k][name].predict(X[rows])
+        return out
 
 
 def blend_weight(s: float) -> float:
