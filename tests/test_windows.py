@@ -258,3 +258,44 @@ def test_windowed_reference_stage_gives_the_reduced_pose(referenced, tmp_path):
         np.testing.assert_array_equal(pickle.loads(pickle.dumps(model)).loads(q), model.loads(q))
     with pytest.raises(ValueError, match="reference_windows go with windows"):
         SurrogateContactModel(model.forward, model.inverse, reference_load=(-1500.0, 100.0), windows=model.windows)
+
+
+def test_a_refit_windows_both_stages_of_a_direct_build(tmp_path):
+    """refine._refit with window_points on a direct build with a reference load: the reference
+    stage and the six loads in the same windows, the forward data in the windows' reduced pose,
+    the training loads reproduced, the file round trip exact."""
+    from kneesim.contact.analytic import TwoSphereFoundation
+    from kneesim.surrogate.build import BuildSettings, build_surrogate
+    from kneesim.surrogate.design_space import DesignSpace
+    from kneesim.surrogate.executors import SerialExecutor
+    from kneesim.surrogate.refine import _outputs, _refit
+    from kneesim.surrogate.synthetic import synthetic_baseline
+
+    contact = TwoSphereFoundation()
+    settings = BuildSettings(n_candidates=300, n_initial=60, trends=(1,), correlations=("gaussian",), pipeline="direct")
+    model, report = build_surrogate(synthetic_baseline(contact, n=41), contact, tmp_path / "b", settings,
+                                    executor=SerialExecutor(), progress=False)
+    assert model.pipeline == "direct" and model.reference_load is not None and model.windows is None
+    training = {k: np.asarray(v) for k, v in model.training.items()}
+    training["outputs"] = _outputs(training["poses"], training["loads"])
+    space = DesignSpace.from_dict(report["design_space"])
+    n = len(training["poses"])
+    windowed = _refit(model, training, space, RefineSettings(window_points=n // 3, window_blend_deg=2.0),
+                      {"n_starts": 1, "seed": 0, "nugget": 1e-10}, {})
+    assert windowed.windows.n_windows == 3 and windowed.reference_windows.n_windows == 3
+    assert windowed.reference_windows.edges == windowed.windows.edges
+    P = training["poses"]
+    Z = np.column_stack([np.full(n, windowed.reference_load[0]), np.full(n, windowed.reference_load[1]),
+                         P[:, [0, 2, 4, 5]]])
+    W = windowed.reduced_poses(P)
+    np.testing.assert_allclose(W[:, 1], P[:, 1] - windowed.reference_windows.predict("yt", Z), atol=1e-12)
+    for k, group in enumerate(windowed.windows.models):  # each window's data are in that reduced pose
+        rows = np.flatnonzero(window_masks(P[:, 5], windowed.windows.edges, 2.0)[k])
+        np.testing.assert_allclose(group["Fy"].X_, W[rows], atol=1e-9)
+    got = np.array([windowed.loads(p) for p in P])
+    scale = np.abs(training["loads"]).max(axis=0)
+    np.testing.assert_allclose(got, training["loads"], atol=2e-3 * scale.max())  # interpolates its data
+    save_surrogate(windowed, tmp_path / "w")
+    back = load_surrogate(tmp_path / "w")
+    for p in P[::7]:
+        np.testing.assert_array_equal(back.loads(p), windowed.loads(p))
