@@ -135,6 +135,7 @@ def test_windows_travel_with_the_file_and_pickle(pair, tmp_path):
 @pytest.mark.parametrize("edit, key", [
     (lambda d: d.pop("windows"), "missing key 'windows'"),
     (lambda d: d["windows"].update(blend=1.0), "'windows' was changed"),
+    (lambda d: d["windows"].pop("reference"), "'windows' must be null or"),
     (lambda d: d["windows"].update(edges=[20.0]), "unexpected key 'models.Fx@w2' ('windows' has 2 windows)"),
     (lambda d: d["models"].pop("Tz@w1"), "missing key 'models.Tz@w1'"),
     (lambda d: d["models"]["Fx@w0"].update(role="forward"), "'models.Fx@w0.role' must be 'window'"),
@@ -256,8 +257,14 @@ def test_windowed_reference_stage_gives_the_reduced_pose(referenced, tmp_path):
     for q in poses[:10]:
         np.testing.assert_array_equal(back.loads(q), model.loads(q))
         np.testing.assert_array_equal(pickle.loads(pickle.dumps(model)).loads(q), model.loads(q))
-    with pytest.raises(ValueError, match="reference_windows go with windows"):
-        SurrogateContactModel(model.forward, model.inverse, reference_load=(-1500.0, 100.0), windows=model.windows)
+    with pytest.raises(ValueError, match="reference_windows need windows"):
+        SurrogateContactModel(model.forward, model.inverse, reference_load=(-1500.0, 100.0),
+                              reference_windows=model.reference_windows)
+    plain = SurrogateContactModel(model.forward, model.inverse, reference_load=(-1500.0, 100.0), windows=model.windows)
+    save_surrogate(plain, tmp_path / "plain")  # forward windows alone (the default) with a reference load
+    back = load_surrogate(tmp_path / "plain")
+    assert back.reference_windows is None and back.windows.n_windows == 3
+    np.testing.assert_array_equal(back.loads(poses[0]), plain.loads(poses[0]))
 
 
 def test_a_refit_windows_both_stages_of_a_direct_build(tmp_path):
@@ -280,7 +287,8 @@ def test_a_refit_windows_both_stages_of_a_direct_build(tmp_path):
     training["outputs"] = _outputs(training["poses"], training["loads"])
     space = DesignSpace.from_dict(report["design_space"])
     n = len(training["poses"])
-    windowed = _refit(model, training, space, RefineSettings(window_points=n // 3, window_blend_deg=2.0),
+    windowed = _refit(model, training, space, RefineSettings(window_points=n // 3, window_blend_deg=2.0,
+                                                             window_reference=True),
                       {"n_starts": 1, "seed": 0, "nugget": 1e-10}, {})
     assert windowed.windows.n_windows == 3 and windowed.reference_windows.n_windows == 3
     assert windowed.reference_windows.edges == windowed.windows.edges

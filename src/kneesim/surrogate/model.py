@@ -140,9 +140,9 @@ class SurrogateContactModel(ContactModel):
     windows: :class:`kneesim.surrogate.windows.FlexionWindows` (direct pipeline only): the six
     loads are then evaluated from the flexion windows' local models, blended at their edges
     (``forward`` stays the global fit they were made with: its box is theirs); None: from
-    ``forward``. reference_windows: with ``windows`` and a ``reference_load`` (then required),
-    the reference stage's yt, xr in the same windows (outputs ``("yt", "xr")``), which then
-    give the reduced pose instead of ``reference``.
+    ``forward``. reference_windows: with ``windows`` and a ``reference_load`` (optional), the
+    reference stage's yt, xr in the same windows (outputs ``("yt", "xr")``), which then give
+    the reduced pose instead of ``reference``.
 
     ``loads`` writes the scratch area of the model's packed array: one instance is not meant to
     be called from several threads at once (processes are fine: it pickles).
@@ -214,10 +214,9 @@ class SurrogateContactModel(ContactModel):
                 if not (np.array_equal(m.lower_, ref.lower_) and np.array_equal(m.upper_, ref.upper_)):
                     raise ValueError(f"SurrogateContactModel: reference window {k}'s model of {n} has another input box "
                                      "than the global reference model")
-        if (reference_windows is not None) != (windows is not None and self.reference_load is not None):
-            raise ValueError("SurrogateContactModel: reference_windows go with windows and a reference_load (both or "
-                             f"neither), got windows={windows is not None}, reference_load={self.reference_load}, "
-                             f"reference_windows={reference_windows is not None}")
+        if reference_windows is not None and (windows is None or self.reference_load is None):
+            raise ValueError("SurrogateContactModel: reference_windows need windows and a reference_load, got "
+                             f"windows={windows is not None}, reference_load={self.reference_load}")
         if reference_windows is not None and (reference_windows.edges != windows.edges
                                               or reference_windows.blend != windows.blend
                                               or reference_windows.outputs != REFERENCE_OUTPUTS):
@@ -526,7 +525,8 @@ def save_surrogate(model: SurrogateContactModel, path) -> Path:
         "pipeline": model.pipeline,
         "reference_load": None if model.reference_load is None else list(model.reference_load),
         "load_ratio_box": None if model.load_ratio_box is None else [b.tolist() for b in model.load_ratio_box],
-        "windows": None if model.windows is None else {"edges": list(model.windows.edges), "blend": model.windows.blend},
+        "windows": None if model.windows is None else {"edges": list(model.windows.edges), "blend": model.windows.blend,
+                                                       "reference": model.reference_windows is not None},
         "models": models,
         "training": sorted(k for k in _TRAIN_KEYS if k in model.training),
         "arrays_file": ARRAYS_NPZ, "arrays_sha256": digest,
@@ -594,10 +594,11 @@ def _check_document(doc: dict, jpath: Path) -> None:
         ("arrays_sha256", lambda v: isinstance(v, str), "a string"),
         ("checksums", lambda v: isinstance(v, dict), "an object"),
         ("models", lambda v: isinstance(v, dict), "an object of Kriging models by output name"),
-        ("windows", lambda v: v is None or (isinstance(v, dict) and sorted(v) == ["blend", "edges"]
+        ("windows", lambda v: v is None or (isinstance(v, dict) and sorted(v) == ["blend", "edges", "reference"]
                                             and isinstance(v["edges"], list) and _numbers(v["edges"], len(v["edges"]))
-                                            and len(v["edges"]) >= 1 and _is(v["blend"], float)),
-         'null or {"edges": [numbers, deg], "blend": number, deg}'),
+                                            and len(v["edges"]) >= 1 and _is(v["blend"], float)
+                                            and isinstance(v["reference"], bool)),
+         'null or {"edges": [numbers, deg], "blend": number, deg, "reference": true|false}'),
     )
     for key, ok, what in checks:
         if not ok(doc[key]):
@@ -611,7 +612,9 @@ def _check_document(doc: dict, jpath: Path) -> None:
         raise SurrogateFileError(f"{jpath}: 'windows' given for the {doc['pipeline']} pipeline (direct only)")
     windowed = tuple(f"{n}{WINDOW_TAG}{k}" for k in range(n_windows) for n in DIRECT_OUTPUTS)
     ref_windowed = tuple(f"{n}{REFERENCE_SUFFIX}{WINDOW_TAG}{k}" for k in range(n_windows) for n in REFERENCE_OUTPUTS) \
-        if doc["reference_load"] is not None else ()
+        if n_windows and doc["windows"]["reference"] else ()
+    if ref_windowed and doc["reference_load"] is None:
+        raise SurrogateFileError(f"{jpath}: 'windows.reference' is true without a reference_load")
     role_of = ({n: "forward" for n in forward_outputs} | {n: "inverse" for n in inverse_outputs}
                | {n + REFERENCE_SUFFIX: "reference" for n in REFERENCE_OUTPUTS} | {n: "window" for n in windowed}
                | {n: "reference_window" for n in ref_windowed})
@@ -743,7 +746,7 @@ def load_surrogate(path) -> SurrogateContactModel:
         windows = ref_windows = None
         if doc["windows"] is not None:
             windows = FlexionWindows(doc["windows"]["edges"], doc["windows"]["blend"], tuple(groups))
-            if doc["reference_load"] is not None:
+            if doc["windows"]["reference"]:
                 ref_windows = FlexionWindows(doc["windows"]["edges"], doc["windows"]["blend"], tuple(ref_groups),
                                              REFERENCE_OUTPUTS)
         return SurrogateContactModel(forward, inverse, meta, training, doc["reference_load"], doc["load_ratio_box"],

@@ -117,7 +117,9 @@ class RefineSettings:
     this many training points each, blended over ``2 window_blend_deg`` (deg) at their edges
     (:mod:`kneesim.surrogate.windows`; what the rounds then simulate, check and keep): a query
     sums over a window's points instead of all (docs/surrogate.md, "Flexion windows"); None: one
-    global model."""
+    global model. window_reference: the reference stage (yt, xr of the reduced pose) in the same
+    windows too (off: on the built-in and ultracongruent designs the windowed change of
+    coordinates made the rounds diverge and miss figures; docs/surrogate.md)."""
 
     rounds: int = 6
     baseline_states: int = 100
@@ -137,6 +139,7 @@ class RefineSettings:
     figure_tolerance: float | None = 1.0
     window_points: int | None = None
     window_blend_deg: float = 2.0
+    window_reference: bool = False
 
     def __post_init__(self):
         if int(self.rounds) != self.rounds or self.rounds < 0:
@@ -433,7 +436,7 @@ def _refit(model, training: dict, space, settings: RefineSettings, kw: dict, ext
         edges = window_edges(training["poses"][:, WINDOW_INPUT], settings.window_points, settings.window_blend_deg)
     blend = float(settings.window_blend_deg)
     ref_windows = None
-    if edges and model.reference_load is not None:
+    if edges and model.reference_load is not None and settings.window_reference:
         groups = _fit_windowed(inv_jobs, REFERENCE_OUTPUTS, inverse, edges, blend, kw, executor, chosen)
         if tolerance is not None:
             groups = [reference_models(g, tolerance) for g in groups]
