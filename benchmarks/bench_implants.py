@@ -4,7 +4,7 @@ Usage:
     python benchmarks/bench_implants.py [--out DIR] [--implants builtin,dm,ultracongruent,flat,medial-pivot]
                                         [--method refined|seed] [--pipeline two-stage|direct]
                                         [--workers 2] [--fallback 1] [--window-points 250|none]
-                                        [--window-blend-deg 2] [--figure-points 20]
+                                        [--window-blend-deg 2]
 
 For each implant: ``reproduce`` into OUT/<implant> (finished stages are reused: delete a folder
 for a fresh timing), then one table row: the 24 seed figures as error / bound (< 1 meets it),
@@ -81,15 +81,12 @@ def main() -> None:
     ap.add_argument("--window-points", default=None,
                     help="RefineSettings.window_points: an integer, or 'none' for one global model (default: the build's)")
     ap.add_argument("--window-blend-deg", type=float, default=None, help="RefineSettings.window_blend_deg (deg)")
-    ap.add_argument("--figure-points", type=int, default=None, help="RefineSettings.figure_points")
     args = ap.parse_args()
     refine = {}
     if args.window_points is not None:
         refine["window_points"] = None if args.window_points.lower() == "none" else int(args.window_points)
     if args.window_blend_deg is not None:
         refine["window_blend_deg"] = args.window_blend_deg
-    if args.figure_points is not None:
-        refine["figure_points"] = args.figure_points
     from kneesim.study.reproduce import reproduce
 
     rows = []
