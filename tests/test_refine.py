@@ -212,29 +212,3 @@ def test_the_runs_figures_against_their_baselines_join_the_stop_test():
     with pytest.raises(ValueError, match="figure_tolerance"):
         RefineSettings(figure_tolerance=0.0)
     assert RefineSettings(figure_tolerance=None).figure_tolerance is None
-
-
-def test_figure_infill_takes_the_baseline_rows_furthest_from_the_run():
-    """_figure_states: the rows where the run leaves its baseline most (relative to each
-    column's seed max-error bound), never a row already trained on, the baseline's own state."""
-    from kneesim.dynamics.result import SimulationResult
-    from kneesim.surrogate.refine import _figure_states
-
-    t = np.linspace(0.0, 1.0, 51)
-    rng = np.random.default_rng(0)
-    pose, loads = rng.normal(size=(51, 6)), rng.normal(size=(51, 6)) * 100
-    base = SimulationResult(time_s=t, pose=pose, loads=loads, applied=np.zeros((51, 3)))
-    run_pose, run_loads = pose.copy(), loads.copy()
-    run_pose[10, 0] += 0.2  # 0.67 of the 0.3 mm bound
-    run_loads[30, 3] += 500.0  # 2 of the 250 N·mm bound: the worst
-    run_loads[31, 1] += 3.0  # 0.2 of the 15 N bound
-    run = SimulationResult(time_s=t, pose=run_pose, loads=run_loads, applied=np.zeros((51, 3)))
-    taught = [{31}]
-    got = _figure_states([base], [run], 2, taught)
-    np.testing.assert_array_equal(got["poses"], pose[[30, 10]])
-    np.testing.assert_array_equal(got["ef"], loads[[30, 10]])
-    assert taught == [{10, 30, 31}]
-    again = _figure_states([base], [run], 1, taught)  # the next worst not yet taught
-    assert len(again["poses"]) == 1 and not any(np.array_equal(again["poses"][0], pose[i]) for i in (10, 30, 31))
-    with pytest.raises(ValueError, match="figure_points"):
-        RefineSettings(figure_points=-1)

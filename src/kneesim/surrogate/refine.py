@@ -52,10 +52,10 @@ from pathlib import Path
 import numpy as np
 
 from kneesim.contact.base import LayerPenetrationError
-from kneesim.geometry.pose import LOAD_COLUMNS, POSE_COLUMNS, POSE_NAMES
+from kneesim.geometry.pose import POSE_NAMES
 from kneesim.surrogate.model import LOCAL_SD_NEIGHBOURS
 from kneesim.surrogate.static import OUTPUT_NAMES, SAMPLE_NAMES
-from kneesim.surrogate.targets import LOAD_NAMES, SEED_BOUNDS, SEED_MAX_BOUND, SEED_RMSE_BOUND, figure_ratios, kind_of
+from kneesim.surrogate.targets import LOAD_NAMES, SEED_MAX_BOUND, SEED_RMSE_BOUND, figure_ratios
 
 __all__ = ["RefineSettings", "ef_check", "refine_surrogate"]
 
@@ -119,12 +119,7 @@ class RefineSettings:
     sums over a window's points instead of all (docs/surrogate.md, "Flexion windows"); None: one
     global model. window_reference: the reference stage (yt, xr of the reduced pose) in the same
     windows too (off: on the built-in and ultracongruent designs the windowed change of
-    coordinates made the rounds diverge and miss figures; docs/surrogate.md). figure_points: in
-    a round whose runs finished but missed a seed figure against their baselines, also add up to
-    this many of the baselines' own states (their EF loads are known: no evaluation) at the
-    output rows where the run is furthest from its baseline, relative to the seed's max-error
-    bounds, and not yet trained on: where a hypersensitive design's run leaves the EF path (0:
-    off)."""
+    coordinates made the rounds diverge and miss figures; docs/surrogate.md)."""
 
     rounds: int = 6
     baseline_states: int = 100
@@ -145,7 +140,6 @@ class RefineSettings:
     window_points: int | None = None
     window_blend_deg: float = 2.0
     window_reference: bool = False
-    figure_points: int = 0
 
     def __post_init__(self):
         if int(self.rounds) != self.rounds or self.rounds < 0:
@@ -164,8 +158,6 @@ class RefineSettings:
             raise ValueError(f"RefineSettings: tolerance must be > 0, got {self.tolerance!r}")
         if self.max_tolerance is not None and not (np.isfinite(self.max_tolerance) and self.max_tolerance > 0):
             raise ValueError(f"RefineSettings: max_tolerance must be > 0 or None, got {self.max_tolerance!r}")
-        if int(self.figure_points) != self.figure_points or self.figure_points < 0:
-            raise ValueError(f"RefineSettings: figure_points must be an integer >= 0, got {self.figure_points!r}")
         if int(self.fallback_points) != self.fallback_points or self.fallback_points < 0:
             raise ValueError(f"RefineSettings: fallback_points must be an integer >= 0, got {self.fallback_points!r}")
         if not (self.fallback_above >= 0):
@@ -594,9 +586,6 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
     rounds, t0, best = [], time.perf_counter(), None
     n_base = 0
     n_tube = 0
-    # the baseline rows trained on, per baseline: those of baseline_states, then the figure infill's
-    taught = [set(_rows(len(b.pose), settings.baseline_states).tolist()) if settings.baseline_states else set()
-              for b in baselines]
     if settings.baseline_states and len(baselines):
         P = np.concatenate([b.pose[_rows(len(b.pose), settings.baseline_states)] for b in baselines])
         L = np.concatenate([b.loads[_rows(len(b.pose), settings.baseline_states)] for b in baselines])
@@ -648,12 +637,6 @@ def refine_surrogate(model, ef_model, runs: list, space, settings: RefineSetting
         if k == settings.rounds:
             break
         new = _new_points(check, settings, space)
-        if use_figures and settings.figure_points and math.isfinite(entry["figures"]["worst"]) \
-                and entry["figures"]["worst"] >= settings.figure_tolerance:
-            states = _figure_states(baselines, results, settings.figure_points, taught)
-            extra = _new_points(states, settings, space)
-            entry["n_added_from_figures"] = int(len(extra["poses"]))
-            new = {key: np.concatenate([new[key], extra[key]]) for key in new}
         if settings.fallback_points and score >= settings.fallback_above:
             states, entry["fallback_run"] = _fallback_states(model, ef_model, runs, settings, space)
             extra = _new_points(states, settings, space)
@@ -704,26 +687,6 @@ def _score(stats: dict, results: list) -> float:
         return float("inf")
     vals = [stats[n]["rmse"] / SEED_RMSE_BOUND[n] for n in LOAD_NAMES if stats[n]["rmse"] is not None]
     return max(vals) if vals else float("inf")
-
-
-def _figure_states(baselines, results: list, k: int, taught: list) -> dict:
-    """{poses, ef (loads)} of up to ``k`` baseline states (split over the runs) at the output
-    rows where each finished run is furthest from its baseline: the largest over the pose and
-    load columns of |run - baseline| / the column's seed max-error bound, the run interpolated
-    onto the baseline's times; rows in ``taught`` (one set per baseline, updated here) are
-    skipped."""
-    bound = np.array([SEED_BOUNDS["mae"][kind_of(c)] for c in POSE_COLUMNS + LOAD_COLUMNS])
-    per_run = max(1, k // max(len(baselines), 1))
-    P, L = [], []
-    for b, r, done in zip(baselines, results, taught):
-        t = np.asarray(b.time_s, dtype=float)
-        ours = np.column_stack([np.interp(t, r.time_s, col) for col in np.hstack([r.pose, r.loads]).T])
-        dev = np.max(np.abs(ours - np.hstack([b.pose, b.loads])) / bound, axis=1)
-        rows = [int(i) for i in np.argsort(-dev, kind="stable") if int(i) not in done][:per_run]
-        done.update(rows)
-        P.append(b.pose[rows])
-        L.append(b.loads[rows])
-    return {"poses": np.concatenate(P).reshape(-1, 6), "ef": np.concatenate(L).reshape(-1, 6)}
 
 
 def _figures(baselines, results: list) -> dict:
