@@ -116,8 +116,8 @@ class RefineSettings:
     pipeline, every refit also fits the six loads as local models in windows of flexion of about
     this many training points each, blended over ``2 window_blend_deg`` (deg) at their edges
     (:mod:`kneesim.surrogate.windows`; what the rounds then simulate, check and keep): a query
-    sums over a window's points instead of all (docs/surrogate.md, "Flexion windows"); None: one
-    global model. window_reference: the reference stage (yt, xr of the reduced pose) in the same
+    sums over a window's points instead of all (docs/surrogate.md, "Flexion windows": on the
+    family 1.3-2.1x cheaper cycles, the same figures met); None: one global model. window_reference: the reference stage (yt, xr of the reduced pose) in the same
     windows too (off: on the built-in and ultracongruent designs the windowed change of
     coordinates made the rounds diverge and miss figures; docs/surrogate.md)."""
 
@@ -137,8 +137,8 @@ class RefineSettings:
     fallback_tolerance: float = 1.0
     fallback_above: float = 10.0
     figure_tolerance: float | None = 1.0
-    window_points: int | None = None
-    window_blend_deg: float = 2.0
+    window_points: int | None = 250
+    window_blend_deg: float = 1.0
     window_reference: bool = False
 
     def __post_init__(self):
