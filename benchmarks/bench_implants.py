@@ -4,7 +4,7 @@ Usage:
     python benchmarks/bench_implants.py [--out DIR] [--implants builtin,dm,ultracongruent,flat,medial-pivot]
                                         [--method refined|seed] [--pipeline two-stage|direct]
                                         [--workers 2] [--fallback 1] [--window-points 250|none]
-                                        [--window-blend-deg 2]
+                                        [--window-blend-deg 2] [--reference-tolerance 1e-4]
 
 For each implant: ``reproduce`` into OUT/<implant> (finished stages are reused: delete a folder
 for a fresh timing), then one table row: the 24 seed figures as error / bound (< 1 meets it),
@@ -27,7 +27,7 @@ from pathlib import Path
 DM = Path(__file__).resolve().parents[2] / "shared" / "data" / "grand_challenge_dm"
 
 
-def _settings(name: str, method: str, fallback=None, pipeline=None, refine=None):
+def _settings(name: str, method: str, fallback=None, pipeline=None, refine=None, reference_tolerance=None):
     from kneesim.contact.spec import ContactSpec, ImplantSpec
     from kneesim.geometry.parametric import VARIANTS
     from kneesim.study.reproduce import StudySettings
@@ -39,6 +39,8 @@ def _settings(name: str, method: str, fallback=None, pipeline=None, refine=None)
         build["pipeline"] = pipeline
     if refine:
         build["refine"] = {**(build.get("refine") or {}), **refine}
+    if reference_tolerance is not None:
+        build["reference_tolerance"] = reference_tolerance
     if name == "builtin":
         implant = ImplantSpec()
     elif name == "dm":
@@ -81,6 +83,7 @@ def main() -> None:
     ap.add_argument("--window-points", default=None,
                     help="RefineSettings.window_points: an integer, or 'none' for one global model (default: the build's)")
     ap.add_argument("--window-blend-deg", type=float, default=None, help="RefineSettings.window_blend_deg (deg)")
+    ap.add_argument("--reference-tolerance", type=float, default=None, help="BuildSettings.reference_tolerance")
     args = ap.parse_args()
     refine = {}
     if args.window_points is not None:
@@ -95,7 +98,7 @@ def main() -> None:
             print(f"skipping dm: {DM} not found")
             continue
         print(f"== {name}", flush=True)
-        settings = _settings(name, args.method, args.fallback, args.pipeline, refine)
+        settings = _settings(name, args.method, args.fallback, args.pipeline, refine, args.reference_tolerance)
         report = reproduce(args.out / name, settings, workers=args.workers, progress=False)
         rows.append(_row(name, report))
     args.out.mkdir(parents=True, exist_ok=True)
