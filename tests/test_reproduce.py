@@ -110,7 +110,7 @@ def test_cli_method_seed_is_the_studys_pipeline(monkeypatch, tmp_path):
     monkeypatch.setattr(rp, "reproduce", fake)
     assert main(["reproduce", "--out", str(tmp_path / "o"), "--method", "seed"]) == 2
     assert seen["build"] == {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None,
-                             "pipeline": "two-stage", "reference_tolerance": 1e-4}
+                             "pipeline": "two-stage"}
     assert main(["reproduce", "--out", str(tmp_path / "o"), "--refine-rounds", "5"]) == 2
     assert seen["build"] == {"refine": {"rounds": 5}}
     assert main(["reproduce", "--out", str(tmp_path / "o"), "--pipeline", "direct"]) == 2
