@@ -85,8 +85,7 @@ PIPELINE_CHOICES = ("auto",) + PIPELINES  # BuildSettings.pipeline; "auto": reso
 # The seed method (the study's pipeline exactly): every accepted point, no refinement, the
 # interpolating Kriging, the two-stage evaluation. BuildSettings fields, as StudySettings.build
 # takes them (BuildSettings.for_method, kneesim reproduce --method seed, bench_implants).
-SEED_METHOD_FIELDS = {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None, "pipeline": "two-stage",
-                      "reference_tolerance": 1e-4}
+SEED_METHOD_FIELDS = {"refine": {"rounds": 0}, "max_fit_points": None, "noise_bounds": None, "pipeline": "two-stage"}
 INVERSE_OF_DIRECT = REFERENCE_OUTPUTS  # the direct pipeline's inverse models: the reference-load pose, static starts
 
 
@@ -113,10 +112,8 @@ class BuildSettings:
     inverse ones compressed to the few points that span their kernel
     (:func:`kneesim.surrogate.kriging.compress_shared` at this pivot tolerance; the forward
     models are then fitted on the poses it reduces): a third of every load evaluation before,
-    a few percent after (docs/surrogate.md, "Reference stage"). 1e-3 since session 14 (with
-    flexion windows the stage was a third of a call again; the family met the same figures,
-    docs/surrogate.md); the seed method keeps 1e-4. None: the inverse models themselves (the
-    form of every build before).
+    a few percent after (docs/surrogate.md, "Reference stage"). None: the inverse models
+    themselves (the form of every build before).
     load_ratio_pad: keep the surrogate's loads physical outside its training data (no load at
     ``Fy <= 0``; loads per unit Fy clipped to the training set's range widened by this fraction
     of it; :func:`kneesim.surrogate.model.load_ratio_box`); None: no such limits.
@@ -171,7 +168,7 @@ class BuildSettings:
     static: StaticSettings = field(default_factory=StaticSettings)
     refine: RefineSettings = field(default_factory=RefineSettings)
     max_fit_points: int | None = 1200
-    reference_tolerance: float | None = 1e-3
+    reference_tolerance: float | None = 1e-4
     kernel_sharing: str = "stage"
     pipeline: str = "auto"
     direct_kernel: str = "all"
