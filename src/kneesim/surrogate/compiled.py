@@ -139,16 +139,11 @@ def pack_surrogate(model) -> np.ndarray:
     # offsets: header, the small blocks, then per stage its index block and its records
     pos = _HEADER + sum(b.size for _, b in blocks)
     for slot, records in stage_records:
-        index = np.zeros(1 + len(records))
-        index[0] = len(records)
-        pos += index.size
-        for r, rec in enumerate(records):
-            index[1 + r] = pos
-            pos += rec.size
+        index, pos = _stage_block(records, pos)
         blocks.append((slot, index))
         blocks += [(None, rec) for rec in records]
     all_records = [rec for _, recs in stage_records for rec in recs]
-    windows = getattr(model, "windows", None)
+    windows = model.windows
     if windows is not None:
         if not direct:
             raise ValueError("pack_surrogate: flexion windows are for the direct pipeline only")
@@ -178,6 +173,18 @@ def pack_surrogate(model) -> np.ndarray:
     return data
 
 
+def _stage_block(records, pos: int):
+    """(the stage block ``[m, offset_1 .. offset_m]`` of ``records`` placed at offset ``pos``,
+    each record right after it, in order; the next free offset)."""
+    index = np.zeros(1 + len(records))
+    index[0] = len(records)
+    pos += index.size
+    for r, rec in enumerate(records):
+        index[1 + r] = pos
+        pos += rec.size
+    return index, pos
+
+
 def _pack_windows(slot: int, windows, names, process_sd, pos: int):
     """(next free offset, [(header slot or None, array)] the window block (for header ``slot``),
     then each window's stage block and records, in placement order from offset ``pos``, [the
@@ -193,13 +200,8 @@ def _pack_windows(slot: int, windows, names, process_sd, pos: int):
     block[W_EDGES : W_EDGES + n_w - 1] = windows.edges
     for k, models in enumerate(windows.models):
         records = _stage_records([models[n] for n in names])
-        index = np.zeros(1 + len(records))
-        index[0] = len(records)
         block[W_EDGES + n_w - 1 + k] = pos
-        pos += index.size
-        for r, rec in enumerate(records):
-            index[1 + r] = pos
-            pos += rec.size
+        index, pos = _stage_block(records, pos)
         placed += [(None, index)] + [(None, rec) for rec in records]
         all_records += records
         ratio = 1.0 if process_sd is None else np.sqrt([models[n].sigma2_ for n in names]) / process_sd

@@ -202,18 +202,10 @@ class SurrogateContactModel(ContactModel):
         if windows is not None:
             if self.pipeline != "direct":
                 raise ValueError("SurrogateContactModel: flexion windows are for the direct pipeline only")
-            for k, group in enumerate(windows.models):
-                for n, m in group.items():
-                    m._require_fitted()
-                    if not (np.array_equal(m.lower_, self.forward[n].lower_) and np.array_equal(m.upper_, self.forward[n].upper_)):
-                        raise ValueError(f"SurrogateContactModel: window {k}'s model of {n} has another input box than "
-                                         "the global forward model (windows scale their inputs to the global box)")
-        for k, group in enumerate(reference_windows.models if reference_windows is not None else ()):
-            for n, m in group.items():
-                ref = (self.reference or self.inverse)[n]
-                if not (np.array_equal(m.lower_, ref.lower_) and np.array_equal(m.upper_, ref.upper_)):
-                    raise ValueError(f"SurrogateContactModel: reference window {k}'s model of {n} has another input box "
-                                     "than the global reference model")
+            _check_window_boxes(windows, self.forward, "window", "the global forward model")
+        if reference_windows is not None:
+            _check_window_boxes(reference_windows, self.reference or self.inverse, "reference window",
+                                "the global reference model")
         if reference_windows is not None and (windows is None or self.reference_load is None):
             raise ValueError("SurrogateContactModel: reference_windows need windows and a reference_load, got "
                              f"windows={windows is not None}, reference_load={self.reference_load}")
@@ -290,8 +282,7 @@ class SurrogateContactModel(ContactModel):
         sd = np.empty((len(P), 6))
         for col, name in enumerate(LOAD_NAMES_6):
             if self.windows is not None:  # each pose's window(s), blended as loads() blends them
-                sd[:, col] = [sum(weight * float(self.windows.models[k][name].predict_sd(w[None])[0])
-                                  for k, weight in self.windows.weights(w[5])) for w in W]
+                sd[:, col] = self.windows.predict_sd(name, W)
             elif name in self.forward:
                 sd[:, col] = self.forward[name].predict_sd(W)
             else:
@@ -384,6 +375,17 @@ class SurrogateContactModel(ContactModel):
                               self.reference_load, self.load_ratio_box,
                               None if self.reference is None else _parts(self.reference), parts(self.windows),
                               parts(self.reference_windows)))
+
+
+def _check_window_boxes(windows: FlexionWindows, glob: dict, what: str, whose: str) -> None:
+    """ValueError unless every window model is fitted and scales its inputs to the box of its
+    output's model in ``glob`` (so that a query's in-box flag is the same for both)."""
+    for k, group in enumerate(windows.models):
+        for n, m in group.items():
+            m._require_fitted()
+            if not (np.array_equal(m.lower_, glob[n].lower_) and np.array_equal(m.upper_, glob[n].upper_)):
+                raise ValueError(f"SurrogateContactModel: {what} {k}'s model of {n} has another input box than "
+                                 f"{whose} (windows scale their inputs to the global box)")
 
 
 def load_ratio_box(loads, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:

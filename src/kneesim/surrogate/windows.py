@@ -88,6 +88,15 @@ class FlexionWindows:
         """Output ``name``'s blended prediction (m,) at inputs X (m, d) (numpy ``Kriging.predict``
         of the window(s) at each row's flexion ``X[:, WINDOW_INPUT]``; the compiled evaluation's
         reference)."""
+        return self._blend(X, lambda k, rows: self.models[k][name].predict(rows))
+
+    def predict_sd(self, name: str, X) -> np.ndarray:
+        """Output ``name``'s Kriging sd (m,) at X (m, d), the windows' own blended with the
+        weights :meth:`predict` blends their predictions with."""
+        return self._blend(X, lambda k, rows: self.models[k][name].predict_sd(rows))
+
+    def _blend(self, X, evaluate) -> np.ndarray:
+        """sum_k weight_k(row) evaluate(k, rows of window k) per row of X (m, d)."""
         X = np.atleast_2d(np.asarray(X, dtype=float))
         weight = np.zeros((len(X), self.n_windows))
         for i, zr in enumerate(X[:, WINDOW_INPUT]):
@@ -97,7 +106,7 @@ class FlexionWindows:
         for k in range(self.n_windows):
             rows = weight[:, k] > 0
             if rows.any():
-                out[rows] += weight[rows, k] * self.models[k][name].predict(X[rows])
+                out[rows] += weight[rows, k] * evaluate(k, X[rows])
         return out
 
 
