@@ -156,7 +156,7 @@ def test_fast_exp_matches_numpy():
     out = np.empty_like(x)
     fast_expneg(x, out)
     ref = np.exp(-x)
-    assert np.max(np.abs(out / ref - 1.0)) <= 1e-14
+    assert np.max(np.abs(out / ref - 1.0)) <= 1e-15  # ~4e-16 (fast_exp); a degree-10 Taylor form: 2e-13
     special = np.array([0.0, 750.0, 1e308, np.inf, np.nan])
     fast_expneg(special, out[:5])
     assert out[0] == 1.0

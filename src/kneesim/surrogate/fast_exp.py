@@ -18,9 +18,9 @@ __all__ = ["fast_expneg"]
 # (n ~ 600 per output, ~3700 per surrogate load evaluation). numba calls libm's scalar exp,
 # which LLVM cannot vectorise, and the llvmlite build here has no SVML (Intel's vector maths
 # library) to substitute, so a loop of math.exp does not vectorise. The exp below is plain
-# arithmetic on arrays (Cody-Waite range reduction, a degree-12 Taylor polynomial, 2^k
-# assembled in the exponent bits), which LLVM vectorises (AVX2/AVX-512); timings in
-# docs/performance.md. Max relative error vs np.exp ~3e-16 over [-700, 0] (tested to <= 1e-14).
+# arithmetic on arrays (Cody-Waite range reduction, a degree-10 polynomial, 2^k assembled in
+# the exponent bits), which LLVM vectorises (AVX2/AVX-512); timings in docs/performance.md. Max
+# relative error vs np.exp ~4e-16 over [-700, 0] (tested to <= 1e-14).
 _LOG2E = 1.4426950408889634  # 1 / ln 2
 # ln 2 split so that k * _LN2_HI is exact for |k| < 2^11 (fdlibm's constants)
 _LN2_HI = 6.93147180369123816490e-01
@@ -30,9 +30,14 @@ _LN2_LO = 1.90821492927058770002e-10
 _ROUND_MAGIC = 6755399441055744.0
 _ROUND_MAGIC_BITS = 0x4338000000000000  # bits of _ROUND_MAGIC, as int64
 _EXP_MAX_ARG = 700.0  # clamp of exp(-x): exp(-700) ~ 1e-304 is normal, 2^k representable
-# 1/j! for j = 12 .. 0 (Horner order); the remainder r^13/13! < 2e-16 for |r| <= ln2/2.
-_EXP_TAYLOR = tuple(1.0 / math.factorial(j) for j in range(12, -1, -1))
-_C12, _C11, _C10, _C9, _C8, _C7, _C6, _C5, _C4, _C3, _C2, _C1, _C0 = _EXP_TAYLOR
+# e^r on |r| <= ln2/2: the near-minimax polynomial of degree 10 (Chebyshev fit of
+# ``mpmath.chebyfit(mpmath.exp, [-ln2/2, ln2/2], 11)`` at 40 digits, error 2.2e-16), highest
+# degree first for Horner; the Taylor polynomial needs degree 12 for the same error (2e-16):
+# two multiply-adds more per kernel point, ~5-8 % of a Kriging pass (docs/performance.md).
+_EXP_POLY = (2.7626357241447223e-07, 2.764018079620985e-06, 2.4801504346997686e-05, 0.00019841170270440067,
+             0.0013888888932488599, 0.008333333385667782, 0.04166666666657314, 0.16666666666554406,
+             0.5000000000000006, 1.0000000000000067, 1.0)
+_C10, _C9, _C8, _C7, _C6, _C5, _C4, _C3, _C2, _C1, _C0 = _EXP_POLY
 
 # Fast-math flags: reassoc/contract let LLVM vectorise the reductions and fuse multiply-adds.
 # _expneg must NOT get reassoc: it would fold (v + M) - M into v and break the rounding. Flags
@@ -75,9 +80,7 @@ def _expneg(x):
     t = a * _LOG2E + _ROUND_MAGIC
     kf = t - _ROUND_MAGIC  # k = round(a / ln2), exactly
     r = (a - kf * _LN2_HI) - kf * _LN2_LO
-    p = _C12
-    p = p * r + _C11
-    p = p * r + _C10
+    p = _C10
     p = p * r + _C9
     p = p * r + _C8
     p = p * r + _C7

@@ -17,7 +17,8 @@ import numpy as np
 from numba import njit
 
 from kneesim.surrogate.fast_exp import _FASTMATH, _expneg
-from kneesim.surrogate.kriging import _CODE, _SQRT5, CONTINUATION_AT_LEAST, CONTINUATION_CONSTANT, Kriging
+from kneesim.surrogate.kriging import (_CODE, _SQRT5, CONTINUATION_AT_LEAST, CONTINUATION_CONSTANT, Kriging,
+                                      trend_exponents)
 
 __all__ = ["KrigingStack", "local_variance_record", "pack_kriging", "pack_kriging_group", "predict_record", "predict_record_into",
            "record_scratch_size", "shares_kernel"]
@@ -99,6 +100,9 @@ def pack_kriging_group(models) -> np.ndarray:
         if not np.array_equal(m.exponents_, exponents[: len(m.exponents_)]):
             raise ValueError(f"pack_kriging_group: model {k}'s trend monomials are not a prefix of the highest order's")
     p = exponents.shape[0]
+    if d == 6 and not any(np.array_equal(exponents, trend_exponents(6, order)) for order in range(4)):
+        raise ValueError("pack_kriging_group: a d = 6 trend must be trend_exponents(6, order) in its order "
+                         "(the predictor forms its monomials by that order: _basis6)")
     w = _CORR_SCALE[code] / first.theta_
     ut = (first._scaled(first.X_) * w).T
     parent, var = _trend_recursion(exponents)
@@ -541,13 +545,48 @@ def _predict_scaled(u, rec, scratch, out):
 
 
 @njit(cache=True, _nrt=False, fastmath=_FASTMATH)
-def _trend_value(c, beta, parent, var, basis):
-    """sum_m beta_m b_m(c) at centred coordinates c, the monomials by the record's recursion
-    (b_0 = 1, b_m = b_parent[m] c_var[m]), written to basis (p,) on the way."""
+def _basis6(c, p, basis):
+    """The first p (1, 7, 28 or 84) monomials of ``trend_exponents(6, order)`` at c (6,) into
+    basis, each the same product as the record's recursion (b_(i, rest) = b_rest c_i), with the
+    indices in the code instead of read from parent/var: the indirect loads made the recursion
+    3x slower (docs/performance.md)."""
     basis[0] = 1.0
-    acc = beta[0]
-    for m in range(1, beta.shape[0]):
-        basis[m] = basis[int(parent[m])] * c[int(var[m])]
+    if p == 1:
+        return
+    for j in range(6):
+        basis[1 + j] = c[j]
+    if p == 7:
+        return
+    m = 7
+    for i in range(6):
+        for j in range(i, 6):
+            basis[m] = c[j] * c[i]
+            m += 1
+    if p == 28:
+        return
+    for i in range(6):
+        for j in range(i, 6):
+            first = 7 + (j * (13 - j)) // 2 - j  # index of the degree-2 term (j, k) is first + k
+            for k in range(j, 6):
+                basis[m] = basis[first + k] * c[i]
+                m += 1
+
+
+@njit(cache=True, _nrt=False, fastmath=_FASTMATH)
+def _trend_value(c, beta, parent, var, basis):
+    """sum_m beta_m b_m(c) at centred coordinates c (d,), the monomials (b_0 = 1, b_m =
+    b_parent[m] c_var[m]; for d = 6 by :func:`_basis6`, the same products) written to basis
+    (p,) first, then one dot product (a separate loop, so that the sum vectorises instead of
+    one serial chain of p additions)."""
+    p = beta.shape[0]
+    if c.shape[0] == 6:  # pack_kriging_group checked that a d = 6 record has the canonical order
+        _basis6(c, p, basis)
+    else:
+        basis[0] = 1.0
+        for m in range(1, p):
+            basis[m] = basis[int(parent[m])] * c[int(var[m])]
+    acc = 0.0
+    for m in range(p):
         acc += beta[m] * basis[m]
     return acc
 
