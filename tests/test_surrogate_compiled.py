@@ -207,6 +207,38 @@ def test_packed_loads_follow_the_reference_load_pose(reference_model):
     assert np.abs(w[:, 1] - poses[:, 1]).max() > 0.1 * (HI[1] - LO[1])
 
 
+def test_reference_stage_is_reused_only_at_the_same_four_inputs(reference_model):
+    """A call whose xt, zt, yr, zr equal the previous call's (the Jacobian's yt and xr columns)
+    reuses the cached reference-load pose (S_REF) and gives the loads of a fresh evaluation
+    bit for bit; any other input change evaluates the stage again."""
+    from kneesim.surrogate.compiled import P_SCRATCH, S_REF
+
+    data = pack_surrogate(reference_model)
+    s0 = int(data[P_SCRATCH])
+    base = _queries(1, 11)[0]
+    out, fresh = np.empty(6), np.empty(6)
+    surrogate_loads_packed(base, data, out)
+    np.testing.assert_array_equal(data[s0 + S_REF + 1 : s0 + S_REF + 5], base[[0, 2, 4, 5]])
+    for j, step in ((1, 0.01), (3, 0.02), (0, 0.01), (2, -0.01), (4, 0.03), (5, 0.05)):
+        q = base.copy()
+        q[j] += step
+        surrogate_loads_packed(q, data, out)
+        surrogate_loads_packed(q, pack_surrogate(reference_model), fresh)
+        np.testing.assert_array_equal(out, fresh)
+        surrogate_loads_packed(base, data, out)  # back to the base pose for the next column
+    # the hit really takes the cached value: tamper with it and a yt-only change follows it
+    data[s0 + S_REF + 5] += 0.05  # yt_ref mm
+    q = base.copy()
+    q[1] += 0.01
+    surrogate_loads_packed(q, data, out)
+    surrogate_loads_packed(q, pack_surrogate(reference_model), fresh)
+    assert np.abs(out - fresh).max() > 1e-6
+    q[0] += 0.01  # a new xt: evaluated again, the tampered value gone
+    surrogate_loads_packed(q, data, out)
+    surrogate_loads_packed(q, pack_surrogate(reference_model), fresh)
+    np.testing.assert_array_equal(out, fresh)
+
+
 @pytest.fixture(scope="module")
 def guarded_model():
     """The synthetic surrogate with compressive (positive) Fy and a load-ratio box from its

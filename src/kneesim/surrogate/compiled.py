@@ -19,7 +19,7 @@ slots by name, ``data[P_...]``):
 
 ======================  ===================================================================
 ``P_MAGIC``             ``PACK_MAGIC`` (7040627.0, "kns"), checked on every call
-``P_VERSION``           ``PACK_VERSION`` (5.0)
+``P_VERSION``           ``PACK_VERSION`` (7.0)
 ``P_SCRATCH``           ``s0``: offset of the scratch area (= payload length)
 ``P_SCRATCH_LEN``       scratch length (S_PREDICT + the largest ``record_scratch_size``)
 ``P_LEN``               total length ``len(data)``
@@ -59,6 +59,9 @@ records                 as :func:`kneesim.surrogate.kriging_packed.pack_kriging_
                         :meth:`SurrogateContactModel.reduced_pose`)
 ``data[s0+S_OUT:+6]``   scratch: one stage's outputs
 ``data[s0+S_OUT2:+6]`` scratch: the second window's outputs where two are blended
+``data[s0+S_REF:+7]``   the last reference-stage result: [valid (1.0), its inputs xt, zt mm, yr,
+                        zr deg, yt_ref mm, xr_ref deg] (:func:`_reduce_pose`: a call at the same
+                        four inputs - the Jacobian's yt and xr columns - reuses it; 0.0 = none)
 ``data[s0+S_PREDICT:]`` scratch for :func:`~kneesim.surrogate.kriging_packed.predict_record_into`
 ======================  ===================================================================
 
@@ -85,13 +88,13 @@ DIRECT_OUTPUTS = FORWARD_OUTPUTS + LOAD_OUTPUTS  # the direct pipeline: all six 
 REFERENCE_OUTPUTS = ("yt", "xr")  # give the reference-load pose
 
 PACK_MAGIC = 7040627.0  # 0x6B6E73, "kns"
-PACK_VERSION = 6.0  # 6: P_WINDOWS; 5: P_LOADS 0 for the direct pipeline; 4: stage blocks of (group) records
+PACK_VERSION = 7.0  # 7: S_REF scratch; 6: P_WINDOWS; 5: P_LOADS 0 for the direct pipeline; 4: stage blocks of (group) records
 (P_MAGIC, P_VERSION, P_SCRATCH, P_SCRATCH_LEN, P_LEN, P_FORWARD_BOX, P_INVERSE_BOX, P_FORWARD, P_LOADS,
  P_REF_LOAD, P_REF, P_RATIO_BOX, P_WINDOWS, P_REF_WINDOWS) = range(14)
 _HEADER = 14
 BOX_UPPER = 6  # a box block is lower (6), then upper (6): upper[j] at offset BOX_UPPER + j
 # scratch offsets: z (6), w (6), stage outputs (6), a second window's outputs (6), predictor's
-S_Z, S_W, S_OUT, S_OUT2, S_PREDICT = 0, 6, 12, 18, 24
+S_Z, S_W, S_OUT, S_OUT2, S_REF, S_PREDICT = 0, 6, 12, 18, 24, 31
 W_COUNT, W_INPUT, W_BLEND, W_EDGES = 0, 1, 2, 3  # window block slots (module docstring)
 _D = 6
 
@@ -287,18 +290,23 @@ def _within_ratio(value, fy, lo, hi):
 
 
 @njit(cache=True, _nrt=False)
-def _reduce_pose(pose, data, z, w, stage_out, scratch, out2):
+def _reduce_pose(pose, data, z, w, stage_out, scratch, out2, last):
     """The forward models' input w (6,): ``pose`` with yt and xr measured from the
-    reference-load pose when the model has a reference load (z, stage_out, out2 are scratch),
-    else the pose."""
+    reference-load pose when the model has a reference load (z, stage_out, out2 are scratch;
+    last (7,): the previous reference result, ``S_REF``, reused when its inputs are this
+    pose's), else the pose."""
     for j in range(6):
         w[j] = pose[j]
     ref = int(data[P_REF_LOAD])
     if ref > 0:  # forward models take the pose measured from the reference-load pose
-        z[0], z[1], z[2], z[3], z[4], z[5] = data[ref], data[ref + 1], pose[0], pose[2], pose[4], pose[5]
-        _eval_windowed(z, data, P_REF, P_REF_WINDOWS, scratch, stage_out[:2], out2[:2])
-        w[1] -= stage_out[0]
-        w[3] -= stage_out[1]
+        if not (last[0] == 1.0 and last[1] == pose[0] and last[2] == pose[2] and last[3] == pose[4]
+                and last[4] == pose[5]):
+            z[0], z[1], z[2], z[3], z[4], z[5] = data[ref], data[ref + 1], pose[0], pose[2], pose[4], pose[5]
+            _eval_windowed(z, data, P_REF, P_REF_WINDOWS, scratch, stage_out[:2], out2[:2])
+            last[0], last[1], last[2], last[3], last[4] = 1.0, pose[0], pose[2], pose[4], pose[5]
+            last[5], last[6] = stage_out[0], stage_out[1]
+        w[1] -= last[5]
+        w[3] -= last[6]
 
 
 @njit(cache=True)
@@ -318,7 +326,7 @@ def reduced_pose_packed(pose, data, out):
     s0 = int(data[P_SCRATCH])  # the views of _scratch, made here (this function is not counted)
     z, stage_out = data[s0 + S_Z : s0 + S_Z + 6], data[s0 + S_OUT : s0 + S_OUT + 6]
     _reduce_pose(pose, data, z, out, stage_out, data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])],
-                 data[s0 + S_OUT2 : s0 + S_OUT2 + 6])
+                 data[s0 + S_OUT2 : s0 + S_OUT2 + 6], data[s0 + S_REF : s0 + S_REF + 7])
 
 
 @njit(cache=True, _nrt=False)
@@ -344,7 +352,7 @@ def surrogate_loads_packed(pose, data, out):
     z, w, stage_out = data[s0 + S_Z : s0 + S_Z + 6], data[s0 + S_W : s0 + S_W + 6], data[s0 + S_OUT : s0 + S_OUT + 6]
     scratch = data[s0 + S_PREDICT : s0 + int(data[P_SCRATCH_LEN])]
     out2 = data[s0 + S_OUT2 : s0 + S_OUT2 + 6]
-    _reduce_pose(pose, data, z, w, stage_out, scratch, out2)
+    _reduce_pose(pose, data, z, w, stage_out, scratch, out2, data[s0 + S_REF : s0 + S_REF + 7])
     _eval_windowed(w, data, P_FORWARD, P_WINDOWS, scratch, stage_out, out2)
     fy, tx = stage_out[0], stage_out[1]
     rb = int(data[P_RATIO_BOX])
