@@ -135,8 +135,9 @@ def bench_model(path: Path, solvers, repeats: int) -> None:
             kriging = call * evals
             print(f"{solver:8s} surrogate per evaluation: {total / evals * 1e6:.2f} us = Kriging pipeline "
                   f"{call * 1e6:.2f} us ({100 * kriging / total:.0f} %) + integrator, rhs, recording and "
-                  f"Python {(total - kriging) / evals * 1e6:.2f} us; of the run's CPU, "
-                  f"{integ:.4f} s inside the integrator, {total - integ:.4f} s recording + Python")
+                  f"Python {(total - kriging) / evals * 1e6:.2f} us; of the last run's CPU ({r.cpu_s:.4f} s: the "
+                  f"best above is another run's), {integ:.4f} s inside the integrator, "
+                  f"{r.cpu_s - integ:.4f} s recording + Python")
             rows = r.settings["contact_evaluations"]["output"]
             print(f"{solver:8s} surrogate cycle split: Kriging {kriging * 1e3:.2f} ms, dynamics (rhs without "
                   f"contact, {r.settings['n_rhs_calls']} calls) {dyn * 1e3:.2f} ms, Radau arithmetic + in-run "
