@@ -27,7 +27,7 @@ def test_without_avx512_nothing_is_set(monkeypatch):
     assert _jit_vectors.configure(env) == "256" and env == {}
     assert _jit_vectors.vector_setting(env) == "numba default (the CPU has no AVX-512)"
     monkeypatch.setattr(_jit_vectors, "_cpu_reports_avx512", lambda: True)
-    assert _jit_vectors.vector_setting(env) == "numba default (256-bit vectors on AVX-512)"
+    assert _jit_vectors.vector_setting(env).startswith("numba default (LLVM's own vector width")
 
 
 def test_versions_name_the_cpu_that_timed_them():
@@ -60,7 +60,9 @@ def test_too_late_once_numba_built_its_code_generator(monkeypatch):
 
 @pytest.mark.skipif(not _jit_vectors._cpu_reports_avx512(), reason="needs an AVX-512 CPU")
 def test_kneesim_kernels_compile_to_512_bit_vectors():
-    """In a fresh process, kneesim's Kriging group pass uses zmm registers (and, opted out, not)."""
+    """In a fresh process, kneesim's Kriging group pass uses zmm registers; opted out, it compiles
+    as numba's default does on this CPU (ymm on Intel's AVX-512 CPUs, whose LLVM tuning prefers
+    256-bit vectors; zmm on AMD Zen 5), judged by a plain numba loop in a process without kneesim."""
     code = ("import numpy as np, numba; import kneesim\n"
             "from kneesim.surrogate import kriging_packed as kp\n"
             "f = numba.njit(fastmath=kp._FASTMATH)(kp._group_sums6.py_func)\n"
@@ -70,6 +72,17 @@ def test_kneesim_kernels_compile_to_512_bit_vectors():
     env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CPU_FEATURES", "KNEESIM_VECTOR_BITS")}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
+    plain = ("import numpy as np, numba\n"
+             "@numba.njit(fastmath=True)\n"
+             "def f(a, b):\n"
+             "    s = 0.0\n"
+             "    for i in range(a.size):\n"
+             "        s += a[i] * b[i]\n"
+             "    return s\n"
+             "f(np.ones(64), np.ones(64))\n"
+             "print('zmm' in f.inspect_asm(f.signatures[0]))\n")
+    default = subprocess.run([sys.executable, "-c", plain], env=env, capture_output=True, text=True, check=True)
     env["KNEESIM_VECTOR_BITS"] = "256"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    out = subprocess.run([sys.executable, "-c", code + "import os; print('NUMBA_CPU_FEATURES' in os.environ)\n"],
+                         env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [default.stdout.strip(), "False"]

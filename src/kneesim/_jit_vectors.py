@@ -1,9 +1,10 @@
 """Let numba's LLVM use 512-bit vectors on AVX-512 machines (kneesim's compiled code).
 
-Why: LLVM's default for AVX-512 CPUs (Skylake-X, Ice Lake, Sapphire Rapids, Zen 4) is
+Why: LLVM's default for Intel's AVX-512 CPUs (Skylake-X, Ice Lake, Sapphire Rapids) is
 "prefer-256-bit" (it avoids the clock drop that 512-bit instructions caused on the first
 AVX-512 chips), so the loop vectoriser emits 4-double ymm code even where the CPU has 8-double
-zmm registers. The surrogate's cost is one such loop (the Kriging kernel pass over the training
+zmm registers (on AMD Zen 5, ``znver5``, LLVM's own tuning already emits zmm code: there the
+setting changes nothing). The surrogate's cost is one such loop (the Kriging kernel pass over the training
 points: distance, exp, weighted sums); with 512-bit vectors it runs ~1.3-1.5x faster here
 (docs/performance.md), while the EF model's cost (ray casting in Embree, numpy) does not move.
 numba's only handle on this is its process-wide target-feature string ``NUMBA_CPU_FEATURES``
@@ -89,4 +90,4 @@ def vector_setting(environ=os.environ) -> str:
         return "user's NUMBA_CPU_FEATURES / NUMBA_CPU_NAME"
     if not _cpu_reports_avx512():
         return "numba default (the CPU has no AVX-512)"
-    return "numba default (256-bit vectors on AVX-512)"
+    return "numba default (LLVM's own vector width for this AVX-512 CPU: 256-bit on Intel's)"
