@@ -86,7 +86,7 @@ def test_fallback_returns_exactly_the_fallback_loads_where_it_triggers(surrogate
     P = baseline.pose[::10] + rng.normal(0, 0.3, (len(baseline.pose[::10]), 6))
     sds = np.array([model.loads_with_sd(p, include_noise=False)[1][1] for p in P])
     tol = float(np.median(sds))  # half the queries above it (Fy), half below
-    fb = FallbackContactModel(model, MODEL, tolerance={"Fy": tol}, outside=False)
+    fb = FallbackContactModel(model, MODEL, tolerance={"Fy": tol}, outside=False, blend=1.0)  # a hard switch
     n_above = 0
     for p, s in zip(P, sds):
         got = fb.loads(p)
@@ -105,6 +105,42 @@ def test_fallback_returns_exactly_the_fallback_loads_where_it_triggers(surrogate
     np.testing.assert_array_equal(strict.loads(far), MODEL.loads(far))
     assert strict.statistics()["fallbacks_outside_box"] == 1
     np.testing.assert_array_equal(FallbackContactModel(model, MODEL, 1e9, outside=False).loads(far), model.loads(far))
+
+
+def test_the_blend_band_mixes_the_two_models_by_a_smoothstep_of_the_estimate(surrogate):
+    baseline, model = surrogate
+    rng = np.random.default_rng(3)
+    P = baseline.pose[::5] + rng.normal(0, 0.3, (len(baseline.pose[::5]), 6))
+    sds = np.array([model.loads_with_sd(p, include_noise=False)[1][1] for p in P])
+    tol = float(np.quantile(sds, 0.8))  # ~20 % above, a band of queries between 0.5 tol and tol
+    fb = FallbackContactModel(model, MODEL, tolerance={"Fy": tol}, outside=False)  # blend 0.5, the default
+    n = {"surrogate": 0, "blend": 0, "ef": 0}
+    for p, s in zip(P, sds):
+        got, sur, ef = fb.loads(p), model.loads(p), MODEL.loads(p)
+        r = s / tol
+        if r > 1.0:
+            n["ef"] += 1
+            np.testing.assert_array_equal(got, ef)
+        elif r <= 0.5:
+            n["surrogate"] += 1
+            np.testing.assert_array_equal(got, sur)
+        else:
+            n["blend"] += 1
+            u = (r - 0.5) / 0.5
+            w = 3 * u ** 2 - 2 * u ** 3
+            np.testing.assert_allclose(got, (1 - w) * sur + w * ef, rtol=1e-12, atol=1e-9)
+    assert min(n.values()) > 0, n
+    st = fb.statistics()
+    assert st["fallbacks"] == n["ef"] and st["blended"] == n["blend"] and st["queries"] == len(P)
+    # the weight is continuous at both ends of the band and 1/2 in its middle
+    assert fb.weight(np.r_[0, 0.5 * tol, 0, 0, 0, 0]) == 0.0
+    assert fb.weight(np.r_[0, tol, 0, 0, 0, 0]) == 1.0
+    assert abs(fb.weight(np.r_[0, 0.75 * tol, 0, 0, 0, 0]) - 0.5) < 1e-12
+    assert abs(fb.weight(np.r_[0, (0.5 + 1e-9) * tol, 0, 0, 0, 0])) < 1e-12
+    assert abs(fb.weight(np.r_[0, (1 - 1e-9) * tol, 0, 0, 0, 0]) - 1.0) < 1e-12
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="blend"):
+            FallbackContactModel(model, MODEL, blend=bad)
 
 
 def test_fallback_tolerances_and_bad_values():

@@ -273,7 +273,8 @@ def test_the_fallback_run_reuses_the_study_and_counts_what_went_to_ef(study, tmp
     st = fb["statistics"]
     assert st["queries"] > 0 and st["fallbacks"] == st["fallbacks_above_tolerance"] + st["fallbacks_outside_box"]
     assert fb["fallback_fraction"] == pytest.approx(st["fallbacks"] / st["queries"])
-    assert fb["tolerance_N_Nmm"]["Fy"] == 3.75 and fb["tolerance_N_Nmm"]["Tx"] == 62.5
+    assert fb["tolerance_N_Nmm"]["Fy"] == 3.75 and fb["tolerance_N_Nmm"]["Tx"] == 62.5 and fb["blend"] == 0.5
+    assert st["blended"] >= 0
     run, summary = read_run(copy / "fallback_simulation", ("ok", "diverged"))
     assert summary["settings"]["contact_model_statistics"] == st
     assert summary["settings"]["contact_path"] == "python-callback"
@@ -290,6 +291,15 @@ def test_the_fallback_run_reuses_the_study_and_counts_what_went_to_ef(study, tmp
 def test_cli_refuses_a_non_positive_fallback_factor(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path / "x"), "--fallback", "0"]) == 2
     assert "--fallback" in capsys.readouterr().err
+    assert main(["reproduce", "--out", str(tmp_path / "x"), "--fallback", "1", "--fallback-blend", "1.5"]) == 2
+    assert "--fallback-blend 1.5" in capsys.readouterr().err
+    assert main(["reproduce", "--out", str(tmp_path / "x"), "--fallback-blend", "0.8"]) == 2
+    assert "only used with --fallback" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="blend"):
+        StudySettings(fallback_blend=0.0)
+    # the blend is part of the fallback stage's key: a stage run with another blend is not reused
+    assert (StudySettings(fallback_tolerance=1.0).stage_key("fallback_simulation")
+            != StudySettings(fallback_tolerance=1.0, fallback_blend=1.0).stage_key("fallback_simulation"))
 
 
 def test_cli_simulate_with_the_ef_fallback_counts_it(study, tmp_path, capsys):

@@ -121,12 +121,22 @@ def given_implant_options(args) -> list[str]:
     return ["--" + k.replace("_", "-") for k in IMPLANT_OPTIONS if getattr(args, k) not in (None, False)]
 
 
-def check_fallback_factor(factor: float) -> None:
-    """CliError unless ``--fallback FACTOR`` is a valid tolerance factor
-    (:func:`kneesim.surrogate.fallback.fallback_tolerance`, one check for every command)."""
-    from kneesim.surrogate.fallback import fallback_tolerance  # numpy: imported only when asked
+def check_fallback_factor(factor: float, blend: float = 0.5) -> None:
+    """CliError unless ``--fallback FACTOR`` is a valid tolerance factor and ``--fallback-blend``
+    a valid blend (:func:`kneesim.surrogate.fallback.fallback_tolerance`, ``fallback_blend``:
+    one check for every command)."""
+    from kneesim.surrogate.fallback import fallback_blend, fallback_tolerance  # numpy: imported only when asked
 
     try:
         fallback_tolerance(factor)
     except ValueError as exc:
         raise CliError(f"--fallback {factor}: {exc} (e.g. 1)") from exc
+    try:
+        fallback_blend(blend)
+    except ValueError as exc:
+        raise CliError(f"--fallback-blend {blend}: {exc} (e.g. 0.5)") from exc
+
+
+FALLBACK_BLEND_HELP = ("with --fallback: from this fraction of the tolerance up to it, EF's loads are blended into "
+                       "the surrogate's by a smoothstep, so that the switch puts no step in the loads (default 0.5; "
+                       "1: a hard switch)")

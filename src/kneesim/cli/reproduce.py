@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 from kneesim.cli.main import CliError
-from kneesim.cli.options import add_implant_arguments, check_fallback_factor, contact_spec_from_args
+from kneesim.cli.options import FALLBACK_BLEND_HELP, add_implant_arguments, check_fallback_factor, contact_spec_from_args
 from kneesim.cli.outputs import check_out, out_path
 
 
@@ -52,6 +52,7 @@ def add_parser(subparsers) -> None:
                    help="also run the surrogate with the EF fallback: queries whose error estimate exceeds FACTOR x "
                         "half the seed max-error bound (1: 7.5 N, 125 N·mm), or outside the training box, go to "
                         "EF; the report says how many did (default: no fallback run)")
+    p.add_argument("--fallback-blend", type=float, default=0.5, metavar="FRACTION", help=FALLBACK_BLEND_HELP)
     p.add_argument("--sensitivity", type=float, default=0.1, metavar="FRACTION",
                    help="rerun the EF baseline with each load offset by FRACTION of its seed RMSE bound (0.1: "
                         "0.3 N, 11 N·mm), and once on a finer EF grid, and report how much of each seed bound that "
@@ -88,7 +89,9 @@ def run(args) -> int:
     elif args.refine_rounds is not None:
         build["refine"] = {"rounds": args.refine_rounds}
     if args.fallback is not None:
-        check_fallback_factor(args.fallback)
+        check_fallback_factor(args.fallback, args.fallback_blend)
+    elif args.fallback_blend != 0.5:
+        raise CliError("--fallback-blend is only used with --fallback")
     if not (0.0 <= args.sensitivity < 1.0):
         raise CliError(f"--sensitivity {args.sensitivity}: must be in [0, 1) (a fraction of the seed RMSE bounds; "
                        "0 skips the check)")
@@ -99,6 +102,7 @@ def run(args) -> int:
         cycles=args.cycles,
         build=build,
         fallback_tolerance=args.fallback,
+        fallback_blend=args.fallback_blend,
         sensitivity_fraction=args.sensitivity or None,
     )
     try:

@@ -13,7 +13,7 @@ import csv
 from pathlib import Path
 
 from kneesim.cli.main import CliError
-from kneesim.cli.options import (add_implant_arguments, check_fallback_factor, contact_spec_from_args,
+from kneesim.cli.options import (FALLBACK_BLEND_HELP, add_implant_arguments, check_fallback_factor, contact_spec_from_args,
                                  given_implant_options)
 from kneesim.cli.outputs import check_out, out_path
 
@@ -37,6 +37,7 @@ def add_parser(subparsers) -> None:
                    help="with --contact surrogate: queries whose error estimate exceeds FACTOR x half the seed "
                         "max-error bound (1: 7.5 N, 125 N·mm), or outside its training box, go to the EF model "
                         "the surrogate was built from (rebuilt from MODEL's recorded recipe); summary.json counts them")
+    p.add_argument("--fallback-blend", type=float, default=0.5, metavar="FRACTION", help=FALLBACK_BLEND_HELP)
     p.add_argument("--profile", type=Path, default=None,
                    help="load-profile CSV (percent_cycle, flexion_deg, axial_force_N, ap_force_N, ie_torque_Nm)")
     p.add_argument("--restraint", default="iso2009", choices=("iso2009", "iso2002", "none"),
@@ -72,8 +73,11 @@ def _contact_model(args):
             raise CliError(f"--surrogate {args.surrogate}: {exc}") from exc
         info = {"contact": "surrogate", "surrogate": str(args.surrogate)}
         if args.fallback is None:
+            if args.fallback_blend != 0.5:
+                raise CliError("--fallback-blend is only used with --fallback")
             return surrogate, info
-        return _with_fallback(surrogate, args), {**info, "fallback_factor": args.fallback}
+        return _with_fallback(surrogate, args), {**info, "fallback_factor": args.fallback,
+                                                 "fallback_blend": args.fallback_blend}
     if args.fallback is not None:
         raise CliError("--fallback is only used with --contact surrogate (it falls back from the surrogate to EF)")
     if args.surrogate is not None:
@@ -94,7 +98,7 @@ def _with_fallback(surrogate, args):
     from kneesim.contact.spec import ContactSpec, build_contact_model
     from kneesim.surrogate.fallback import FallbackContactModel
 
-    check_fallback_factor(args.fallback)
+    check_fallback_factor(args.fallback, args.fallback_blend)
     recipe = surrogate.meta.get("contact")
     if not recipe:
         raise CliError(f"--fallback: {args.surrogate} records no EF contact recipe to fall back to "
@@ -104,7 +108,7 @@ def _with_fallback(surrogate, args):
     except (OSError, ValueError) as exc:
         raise CliError(f"--fallback: the EF model recorded in {args.surrogate} cannot be rebuilt ({exc}); are "
                        "its mesh files still where they were?") from exc
-    return FallbackContactModel(surrogate, ef, args.fallback)
+    return FallbackContactModel(surrogate, ef, args.fallback, blend=args.fallback_blend)
 
 
 def write_machine_csv(result, path) -> Path:
@@ -166,7 +170,8 @@ def run(args) -> int:
     stats = result.settings.get("contact_model_statistics")
     if stats and "fallbacks" in stats:
         print(f"EF fallback: {stats['fallbacks']} of {stats['queries']} queries went to EF "
-              f"({stats['fallbacks_above_tolerance']} above the tolerance, {stats['fallbacks_outside_box']} outside the box)")
+              f"({stats['fallbacks_above_tolerance']} above the tolerance, {stats['fallbacks_outside_box']} outside the box), "
+              f"{stats.get('blended', 0)} blended EF into the surrogate's loads")
     if result.status != "ok":
         print(f"kneesim: {result.message}")
         return 1

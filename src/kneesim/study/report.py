@@ -100,7 +100,9 @@ def _ef_check_lines(report: dict) -> list[str]:
                   f"training box, went to EF: {st.get('fallbacks', 0)} of {st.get('queries', 0)} queries"
                   f"{'' if frac is None else f' ({100 * frac:.1f} %)'} "
                   f"({st.get('fallbacks_above_tolerance', 0)} above tolerance, {st.get('fallbacks_outside_box', 0)} "
-                  f"outside the box). Status: {fb['status']}. CPU {fb['cpu_s']:.3f} s, speed-up "
+                  f"outside the box); {st.get('blended', 0)} more, whose estimate lay between "
+                  f"{_fmt(fb.get('blend', 1.0))} x the tolerance and it, got a smoothstep blend of the two. "
+                  f"Status: {fb['status']}. CPU {fb['cpu_s']:.3f} s, speed-up "
                   f"{_speedup_text(fb.get('speedup'))}; {fb['figures_met']} of {fb['figures_total']} seed "
                   "figures (per column) met against the EF run.", "",
                   "| quantity | RMSE | max abs error |", "| --- | --- | --- |"]

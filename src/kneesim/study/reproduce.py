@@ -41,7 +41,9 @@ class StudySettings:
     :class:`kneesim.surrogate.build.BuildSettings`. fallback_tolerance: None (default), or run a
     further surrogate simulation with the EF fallback (:class:`kneesim.surrogate.fallback.FallbackContactModel`)
     at this factor (-) on half the seed max-error bound per load (:func:`kneesim.surrogate.fallback.fallback_tolerance`),
-    reported beside the plain one. sensitivity_fraction: rerun the EF baseline with each load
+    reported beside the plain one; fallback_blend: where that run starts blending EF into the
+    surrogate's loads, as a fraction (-) of the tolerance (0.5; 1: a hard switch).
+    sensitivity_fraction: rerun the EF baseline with each load
     offset by this fraction of its seed RMSE bound and report how much of each seed bound that
     alone uses (:mod:`kneesim.study.baseline_sensitivity`: six more EF cycles); None: skip.
     sensitivity_grid_factor: with it, also rerun the baseline with the EF grid's elements per
@@ -56,10 +58,14 @@ class StudySettings:
     simulation: dict = field(default_factory=dict)
     build: dict = field(default_factory=dict)
     fallback_tolerance: float | None = None
+    fallback_blend: float = 0.5
     sensitivity_fraction: float | None = 0.1
     sensitivity_grid_factor: float | None = 2.0
 
     def __post_init__(self):
+        from kneesim.surrogate.fallback import fallback_blend
+
+        fallback_blend(self.fallback_blend)
         f = self.sensitivity_fraction
         if f is not None and not (0.0 < f < 1.0):
             raise ValueError(f"StudySettings.sensitivity_fraction must be in (0, 1) or None, got {f!r}")
@@ -82,7 +88,7 @@ class StudySettings:
         parts = {"ef_simulation": ["contact", "profile_csv", "restraint", "cycles", "simulation"]}
         parts["surrogate_build"] = parts["ef_simulation"] + ["build"]
         parts["surrogate_simulation"] = parts["surrogate_build"]
-        parts["fallback_simulation"] = parts["surrogate_build"] + ["fallback_tolerance"]
+        parts["fallback_simulation"] = parts["surrogate_build"] + ["fallback_tolerance", "fallback_blend"]
         parts["ef_sensitivity"] = parts["ef_simulation"] + ["sensitivity_fraction", "sensitivity_grid_factor"]
         blob = json.dumps({k: d[k] for k in parts[stage]}, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -222,7 +228,7 @@ def reproduce(
     if settings.fallback_tolerance is not None:
         from kneesim.surrogate.fallback import FallbackContactModel
 
-        fallback = FallbackContactModel(surrogate, ef_model, settings.fallback_tolerance)
+        fallback = FallbackContactModel(surrogate, ef_model, settings.fallback_tolerance, blend=settings.fallback_blend)
         fb_result, fb_summary = _simulation_stage(
             "stage 3b/4 surrogate simulation with the EF fallback", out_dir / "fallback_simulation",
             settings.stage_key("fallback_simulation"), fallback, run, progress,
@@ -348,7 +354,7 @@ def _fallback_summary(ef_result, fb_result, fb_summary: dict, timing: dict, cpu:
     verdicts = check_against_seed(errors, speedup, complete)
     ratios = figure_ratios(errors)
     queries = stats.get("queries", 0)
-    return {"tolerance_N_Nmm": dict(zip(LOAD_NAMES, fallback.tolerance.tolist())),
+    return {"tolerance_N_Nmm": dict(zip(LOAD_NAMES, fallback.tolerance.tolist())), "blend": fallback.blend,
             "status": fb_result.status, "message": fb_result.message, "statistics": stats,
             "fallback_fraction": (stats.get("fallbacks", 0) / queries) if queries else None,
             "cpu_s": fb_cpu, "speedup": speedup, "rmse": errors["rmse"], "mae": errors["mae"],

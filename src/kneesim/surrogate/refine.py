@@ -262,7 +262,9 @@ def _fallback_states(model, ef_model, runs: list, settings: RefineSettings, spac
 
     poses, loads, notes = [], [], {"queries": 0, "fallbacks": 0, "runs": []}
     for run in runs:
-        fb = FallbackContactModel(model, ef_model, settings.fallback_tolerance, record=True)
+        # a hard switch: these runs only collect EF states where the estimate passes the
+        # tolerance (the refinement was measured with it; a blend would add its band's states too)
+        fb = FallbackContactModel(model, ef_model, settings.fallback_tolerance, record=True, blend=1.0)
         try:
             r = simulate(fb, progress=False, **run)
             notes["runs"].append(r.status)
