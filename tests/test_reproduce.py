@@ -58,6 +58,12 @@ def test_report_has_the_documented_structure(study):
     assert "## How sensitive the EF baseline is" in md and sens["worst"]["figure"] in md
     assert sens["grid"]["grid"] == [44, 24] and len(sens["grid"]["figure_ratios"]) == 24  # 2x the elements
     assert "44x24 elements per compartment" in md and "| EF on a finer grid, same column |" in md
+    phys = on_disk["physical_checks"]  # the built-in baseline is physical: every check passes, tabulated
+    rows = len((out / "ef_simulation" / "trajectory.csv").read_text().splitlines()) - 1
+    assert phys["ok"] and phys["n_rows"] == rows  # every output row of the EF baseline
+    assert set(phys["checks"]) == {"peak_pressure_MPa", "layer_squeeze", "edge_contact_share", "min_compartment_share"}
+    assert 5.0 < phys["checks"]["peak_pressure_MPa"]["value"] < 60.0
+    assert "## Physical checks of the EF baseline" in md and "CHECK" not in md
     assert (out / "ef_sensitivity" / "sensitivity.png").stat().st_size > 0 and "ef_sensitivity/sensitivity.png" in md
 
 

@@ -145,6 +145,27 @@ def _sensitivity_lines(report: dict) -> list[str]:
     return lines
 
 
+def _physical_lines(report: dict) -> list[str]:
+    """The EF baseline's physical checks (kneesim.study.plausibility) as a table with hints."""
+    phys = report.get("physical_checks")
+    if not phys:
+        return []
+    lines = ["## Physical checks of the EF baseline", "",
+             "What a person reads off the pressure map and the trajectory before trusting any figure "
+             "(kneesim.study.plausibility; limits are parameters).", "",
+             "| check | value | limit | at t (s) | verdict |", "| --- | --- | --- | --- | --- |"]
+    for name, c in phys["checks"].items():
+        bound = ("> " if name == "min_compartment_share" else "<= ") + _fmt(c["limit"])
+        value = "-" if c["value"] is None else _fmt(c["value"])
+        at = "-" if c["time_s"] is None else f"{c['time_s']:.3f}"
+        lines.append(f"| {c['what']} | {value} | {bound} | {at} | {'ok' if c['ok'] else 'CHECK'} |")
+    lines.append("")
+    for name, c in phys["checks"].items():
+        if not c["ok"]:
+            lines += [f"**{name}**: {c['hint']}.", ""]
+    return lines
+
+
 def render_markdown(report: dict) -> str:
     """The report as Markdown: errors, CPU time and sampling, each beside the study's value."""
     seed = report["seed_bounds"]
@@ -184,6 +205,7 @@ def render_markdown(report: dict) -> str:
         *(["The last column: the EF model on a finer grid against the EF baseline, in the same column (\"How "
            "sensitive the EF baseline is\", below). Where it is larger than this run's error, the surrogate is "
            "closer to the baseline than the EF model is to itself on a finer grid.", ""] if grid else []),
+        *_physical_lines(report),
         "## CPU time (s)",
         "",
         "| stage | study (Matlab, 3 GHz Xeon) | this run |",

@@ -21,6 +21,7 @@ from kneesim.study.bounds import SEED_BOUNDS, check_against_seed, figure_ratios
 from kneesim.dynamics.compare import compare
 from kneesim.study.error_estimate import surrogate_ef_check, write_ef_check
 from kneesim.study.figure import plot_figure1
+from kneesim.study.plausibility import physical_checks
 from kneesim.study.report import write_report_json, write_report_md
 from kneesim.study.timing import simulation_cpu
 from kneesim.surrogate.targets import LOAD_NAMES
@@ -256,6 +257,7 @@ def reproduce(
     check = surrogate_ef_check(surrogate, ef_model, sur_result, settings.fallback_tolerance or 1.0)
     peak = int(np.argmax(ef_result.applied[:, 0]))
     state = ef_model.evaluate(ef_result.pose[peak])
+    physical = physical_checks(ef_model, ef_result.time_s, ef_result.pose)
     figure = dict(
         period_s=period_s, pressure=(ef_model.grid, state.pressure_mpa, float(ef_result.time_s[peak])),
         title=f"kneesim: EF vs Kriging surrogate ({_implant_label(settings.contact.implant)})",
@@ -291,6 +293,7 @@ def reproduce(
         "ef_sensitivity": sensitivity,
         "out_of_box_queries": sur_summary.get("out_of_box_queries"),
         "surrogate_queries": sur_summary.get("surrogate_queries"),
+        "physical_checks": physical,
         "peak_axial_load": {"time_s": float(ef_result.time_s[peak]),
                             "max_pressure_MPa": state.max_pressure_mpa,
                             "elements_in_contact": state.n_in_contact},
