@@ -134,8 +134,9 @@ def physical_checks(ef_model, time_s, poses, limits: PlausibilityLimits = Plausi
         "edge_contact_share": verdict(
             edge_share, limits.edge_load_fraction, True,
             "largest share of a compartment's contact force within one element of its grid's edge (-)",
-            "the contact reaches the edge of the modelled surface: the femur rides on the insert's rim or the "
-            "element grid is too small for the design; check the axes, the seating and the insert mesh"),
+            "the contact reaches the edge of the modelled surface, where the EF loads are truncated: the femur "
+            "overhangs the insert's edge or rides on its rim (edge loading: the design's own where its ML or AP "
+            "motion is free), or the element grid is too small; else check the axes, the seating and the insert mesh"),
         "min_compartment_share": verdict(
             share, limits.min_compartment_share, False,
             "smallest share of the axial force on either compartment where the axial force is high (-)",
