@@ -6,7 +6,7 @@ import pytest
 from kneesim.contact.ef import LATERAL, MEDIAL, ContactState
 from kneesim.contact.spec import ContactSpec, build_contact_model
 from kneesim.geometry.grid import ElementGrid
-from kneesim.study.plausibility import PlausibilityLimits, physical_checks
+from kneesim.study.plausibility import PlausibilityLimits, failed_check_lines, physical_checks
 
 POSES = np.array([[0.0, y, 0.0, 0.0, 0.0, 0.0] for y in (-0.02, -0.06, -0.12)])
 TIMES = np.array([0.0, 0.1, 0.2])
@@ -73,11 +73,15 @@ def test_edge_contact_and_a_lifted_condyle_are_flagged_with_where_they_happened(
     lift = res["checks"]["min_compartment_share"]
     assert not lift["ok"] and lift["time_s"] == 0.9 and lift["value"] == pytest.approx(0.8 / 80.8)
     assert res["checks"]["peak_pressure_MPa"]["ok"] and not res["ok"]
+    lines = failed_check_lines(res)  # what the console says: the two failed checks, with when
+    assert len(lines) == 2 and "edge_contact_share" in lines[0] and "t = 0.500 s" in lines[0]
+    assert "min_compartment_share" in lines[1] and "--mirror" in lines[1]
     # the centred patch alone passes every check; rows under half the peak axial force are not
     # judged for lift-off (swing)
     light = _centre_patch(0.1, 0.0)
     alone = physical_checks(_Crafted([centred, light]), np.array([0.0, 0.5]), np.array([[0.0] * 6, [1.0] + [0.0] * 5]))
     assert alone["ok"], alone
+    assert failed_check_lines(alone) == [] and failed_check_lines(None) == []
     looser = physical_checks(model, np.array([0.0, 0.5, 0.9]), poses,
                              PlausibilityLimits(edge_load_fraction=0.2, min_compartment_share=0.005))
     assert looser["ok"]

@@ -267,6 +267,8 @@ def test_cli_ef_simulation_writes_outputs(tmp_path):
         assert (out / name).is_file()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ok" and summary["rhs_evaluations"] > 0
+    phys = summary["physical_checks"]  # an EF run is checked for its physics at every output row
+    assert phys["ok"] and phys["n_rows"] == 101 and 5 < phys["checks"]["peak_pressure_MPa"]["value"] < 60
     with open(out / "trajectory.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 101

@@ -120,10 +120,9 @@ def run(args) -> int:
                       **({} if report.get("fallback") is None else {"fallback": {
                           k: report["fallback"][k] for k in ("statistics", "speedup", "figures_met")}})},
                      indent=2))
-    phys = report.get("physical_checks") or {"checks": {}}
-    for name, c in phys["checks"].items():
-        if not c["ok"]:
-            print(f"kneesim: check the EF baseline: {name} {c['value']:.3g} at t = {c['time_s']:.3f} s "
-                  f"(limit {c['limit']:g}): {c['hint']}")
+    from kneesim.study.plausibility import failed_check_lines
+
+    for line in failed_check_lines(report.get("physical_checks")):
+        print(f"kneesim: {line}")
     print(f"report: {Path(args.out) / 'report.md'}  figure: {Path(args.out) / 'figure1.png'}")
     return 0

@@ -163,6 +163,14 @@ def run(args) -> int:
         raise CliError(str(exc)) from exc
     extra = {"command": "simulate", **contact_info,
              "profile_csv": str(args.profile) if args.profile else None}
+    checks = None
+    if contact_info.get("contact") == "ef":  # the EF run's own physics (a surrogate has no pressures)
+        import numpy as np
+
+        from kneesim.study.plausibility import physical_checks
+
+        rows = np.isfinite(result.time_s) & np.all(np.isfinite(result.pose), axis=1)
+        checks = extra["physical_checks"] = physical_checks(model, result.time_s[rows], result.pose[rows])
     paths = write_run(result, args.out, extra_summary=extra,
                       extra_files={"machine.csv": lambda path: write_machine_csv(result, path)})
     print(f"{result.status}: {len(result.time_s)} samples, {result.cpu_s:.2f} s CPU, "
@@ -172,6 +180,11 @@ def run(args) -> int:
         print(f"EF fallback: {stats['fallbacks']} of {stats['queries']} queries went to EF "
               f"({stats['fallbacks_above_tolerance']} above the tolerance, {stats['fallbacks_outside_box']} outside the box), "
               f"{stats.get('blended', 0)} blended EF into the surrogate's loads")
+    if checks is not None:
+        from kneesim.study.plausibility import failed_check_lines
+
+        for line in failed_check_lines(checks):
+            print(f"kneesim: {line}")
     if result.status != "ok":
         print(f"kneesim: {result.message}")
         return 1

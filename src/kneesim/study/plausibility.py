@@ -35,7 +35,7 @@ import numpy as np
 
 from kneesim.contact.ef import LATERAL, MEDIAL
 
-__all__ = ["PlausibilityLimits", "physical_checks"]
+__all__ = ["PlausibilityLimits", "failed_check_lines", "physical_checks"]
 
 
 @dataclass(frozen=True)
@@ -144,3 +144,9 @@ def physical_checks(ef_model, time_s, poses, limits: PlausibilityLimits = Plausi
     }
     return {"ok": all(c["ok"] for c in checks.values()), "checks": checks, "limits": asdict(limits),
             "n_rows": int(len(poses))}
+
+
+def failed_check_lines(result: dict) -> list[str]:
+    """One console line per failed check of a :func:`physical_checks` result (none if all pass)."""
+    return [f"check the EF run: {name} {c['value']:.3g} at t = {c['time_s']:.3f} s (limit {c['limit']:g}): {c['hint']}"
+            for name, c in (result or {}).get("checks", {}).items() if not c["ok"]]
