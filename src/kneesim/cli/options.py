@@ -121,20 +121,25 @@ def given_implant_options(args) -> list[str]:
     return ["--" + k.replace("_", "-") for k in IMPLANT_OPTIONS if getattr(args, k) not in (None, False)]
 
 
-def check_fallback_factor(factor: float, blend: float = 0.5) -> None:
+def check_fallback_factor(factor: float | None, blend: float | None = None) -> float | None:
     """CliError unless ``--fallback FACTOR`` is a valid tolerance factor and ``--fallback-blend``
-    a valid blend (:func:`kneesim.surrogate.fallback.fallback_tolerance`, ``fallback_blend``:
-    one check for every command)."""
-    from kneesim.surrogate.fallback import fallback_blend, fallback_tolerance  # numpy: imported only when asked
+    (None: not given) a valid blend given with it (:func:`kneesim.surrogate.fallback.fallback_tolerance`,
+    ``fallback_blend``: one check for every command). Returns the blend to use (None without
+    --fallback)."""
+    if factor is None:
+        if blend is not None:
+            raise CliError("--fallback-blend is only used with --fallback")
+        return None
+    from kneesim.surrogate.fallback import DEFAULT_BLEND, fallback_blend, fallback_tolerance  # numpy: only when asked
 
     try:
         fallback_tolerance(factor)
     except ValueError as exc:
         raise CliError(f"--fallback {factor}: {exc} (e.g. 1)") from exc
     try:
-        fallback_blend(blend)
+        return fallback_blend(DEFAULT_BLEND if blend is None else blend)
     except ValueError as exc:
-        raise CliError(f"--fallback-blend {blend}: {exc} (e.g. 0.5)") from exc
+        raise CliError(f"--fallback-blend {blend}: {exc} (e.g. {DEFAULT_BLEND})") from exc
 
 
 FALLBACK_BLEND_HELP = ("with --fallback: from this fraction of the tolerance up to it, EF's loads are blended into "

@@ -52,7 +52,7 @@ def add_parser(subparsers) -> None:
                    help="also run the surrogate with the EF fallback: queries whose error estimate exceeds FACTOR x "
                         "half the seed max-error bound (1: 7.5 N, 125 N·mm), or outside the training box, go to "
                         "EF; the report says how many did (default: no fallback run)")
-    p.add_argument("--fallback-blend", type=float, default=0.5, metavar="FRACTION", help=FALLBACK_BLEND_HELP)
+    p.add_argument("--fallback-blend", type=float, default=None, metavar="FRACTION", help=FALLBACK_BLEND_HELP)
     p.add_argument("--sensitivity", type=float, default=0.1, metavar="FRACTION",
                    help="rerun the EF baseline with each load offset by FRACTION of its seed RMSE bound (0.1: "
                         "0.3 N, 11 N·mm), and once on a finer EF grid, and report how much of each seed bound that "
@@ -88,10 +88,7 @@ def run(args) -> int:
         build.update(copy.deepcopy(SEED_METHOD_FIELDS))
     elif args.refine_rounds is not None:
         build["refine"] = {"rounds": args.refine_rounds}
-    if args.fallback is not None:
-        check_fallback_factor(args.fallback, args.fallback_blend)
-    elif args.fallback_blend != 0.5:
-        raise CliError("--fallback-blend is only used with --fallback")
+    blend = check_fallback_factor(args.fallback, args.fallback_blend)
     if not (0.0 <= args.sensitivity < 1.0):
         raise CliError(f"--sensitivity {args.sensitivity}: must be in [0, 1) (a fraction of the seed RMSE bounds; "
                        "0 skips the check)")
@@ -102,7 +99,7 @@ def run(args) -> int:
         cycles=args.cycles,
         build=build,
         fallback_tolerance=args.fallback,
-        fallback_blend=args.fallback_blend,
+        **({} if blend is None else {"fallback_blend": blend}),
         sensitivity_fraction=args.sensitivity or None,
     )
     try:

@@ -37,7 +37,7 @@ def add_parser(subparsers) -> None:
                    help="with --contact surrogate: queries whose error estimate exceeds FACTOR x half the seed "
                         "max-error bound (1: 7.5 N, 125 N·mm), or outside its training box, go to the EF model "
                         "the surrogate was built from (rebuilt from MODEL's recorded recipe); summary.json counts them")
-    p.add_argument("--fallback-blend", type=float, default=0.5, metavar="FRACTION", help=FALLBACK_BLEND_HELP)
+    p.add_argument("--fallback-blend", type=float, default=None, metavar="FRACTION", help=FALLBACK_BLEND_HELP)
     p.add_argument("--profile", type=Path, default=None,
                    help="load-profile CSV (percent_cycle, flexion_deg, axial_force_N, ap_force_N, ie_torque_Nm)")
     p.add_argument("--restraint", default="iso2009", choices=("iso2009", "iso2002", "none"),
@@ -73,13 +73,13 @@ def _contact_model(args):
             raise CliError(f"--surrogate {args.surrogate}: {exc}") from exc
         info = {"contact": "surrogate", "surrogate": str(args.surrogate)}
         if args.fallback is None:
-            if args.fallback_blend != 0.5:
-                raise CliError("--fallback-blend is only used with --fallback")
+            check_fallback_factor(None, args.fallback_blend)
             return surrogate, info
-        return _with_fallback(surrogate, args), {**info, "fallback_factor": args.fallback,
-                                                 "fallback_blend": args.fallback_blend}
+        model = _with_fallback(surrogate, args)
+        return model, {**info, "fallback_factor": args.fallback, "fallback_blend": model.blend}
     if args.fallback is not None:
         raise CliError("--fallback is only used with --contact surrogate (it falls back from the surrogate to EF)")
+    check_fallback_factor(None, args.fallback_blend)  # --fallback-blend alone: refused
     if args.surrogate is not None:
         raise CliError("--surrogate is only used with --contact surrogate")
     from kneesim.contact.spec import build_contact_model, build_implant
@@ -98,7 +98,7 @@ def _with_fallback(surrogate, args):
     from kneesim.contact.spec import ContactSpec, build_contact_model
     from kneesim.surrogate.fallback import FallbackContactModel
 
-    check_fallback_factor(args.fallback, args.fallback_blend)
+    blend = check_fallback_factor(args.fallback, args.fallback_blend)
     recipe = surrogate.meta.get("contact")
     if not recipe:
         raise CliError(f"--fallback: {args.surrogate} records no EF contact recipe to fall back to "
@@ -108,7 +108,7 @@ def _with_fallback(surrogate, args):
     except (OSError, ValueError) as exc:
         raise CliError(f"--fallback: the EF model recorded in {args.surrogate} cannot be rebuilt ({exc}); are "
                        "its mesh files still where they were?") from exc
-    return FallbackContactModel(surrogate, ef, args.fallback, blend=args.fallback_blend)
+    return FallbackContactModel(surrogate, ef, args.fallback, blend=blend)
 
 
 def write_machine_csv(result, path) -> Path:

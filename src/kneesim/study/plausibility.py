@@ -105,22 +105,21 @@ def physical_checks(ef_model, time_s, poses, limits: PlausibilityLimits = Plausi
         peak_p[i] = state.max_pressure_mpa
         ratio[i] = float(state.max_penetration_ratio)
         fy[i] = state.compartment_loads[[MEDIAL, LATERAL], 1]
-        for code in (MEDIAL, LATERAL):
-            sel = (comp == code) & (p > 0)
-            load = float(np.sum(p[sel] * grid.areas[sel]))
-            if load > 0:
-                edge_share[i] = max(edge_share[i], float(np.sum((p * grid.areas)[sel & edge])) / load)
+        force = p * grid.areas  # element contact force (N), zero out of contact
+        load = np.bincount(comp, force, minlength=2)
+        on_edge = np.bincount(comp[edge], force[edge], minlength=2)
+        edge_share[i] = float(np.max(np.divide(on_edge, load, out=np.zeros(2), where=load > 0)))
     total = fy.sum(axis=1)
     loaded = total >= limits.loaded_fraction * max(float(total.max()), 1e-12)
     share = np.where(loaded, fy.min(axis=1) / np.maximum(total, 1e-12), np.inf)
 
-    def verdict(values, limit, above_is_bad, what, hint, fmt=float):
+    def verdict(values, limit, above_is_bad, what, hint):
         i = int(np.argmax(values) if above_is_bad else np.argmin(values))
         v = values[i]
         if not np.isfinite(v):
             return {"ok": True, "value": None, "limit": limit, "time_s": None, "what": what, "hint": hint}
         ok = bool(v <= limit) if above_is_bad else bool(v >= limit)
-        return {"ok": ok, "value": fmt(v), "limit": limit, "time_s": float(time_s[i]), "what": what, "hint": hint}
+        return {"ok": ok, "value": float(v), "limit": limit, "time_s": float(time_s[i]), "what": what, "hint": hint}
 
     checks = {
         "peak_pressure_MPa": verdict(

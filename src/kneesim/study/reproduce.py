@@ -24,6 +24,7 @@ from kneesim.study.figure import plot_figure1
 from kneesim.study.plausibility import physical_checks
 from kneesim.study.report import write_report_json, write_report_md
 from kneesim.study.timing import simulation_cpu
+from kneesim.surrogate.fallback import DEFAULT_BLEND, fallback_blend
 from kneesim.surrogate.targets import LOAD_NAMES
 from kneesim.versions import package_versions
 
@@ -59,13 +60,11 @@ class StudySettings:
     simulation: dict = field(default_factory=dict)
     build: dict = field(default_factory=dict)
     fallback_tolerance: float | None = None
-    fallback_blend: float = 0.5
+    fallback_blend: float = DEFAULT_BLEND
     sensitivity_fraction: float | None = 0.1
     sensitivity_grid_factor: float | None = 2.0
 
     def __post_init__(self):
-        from kneesim.surrogate.fallback import fallback_blend
-
         fallback_blend(self.fallback_blend)
         f = self.sensitivity_fraction
         if f is not None and not (0.0 < f < 1.0):

@@ -36,7 +36,9 @@ import numpy as np
 from kneesim.contact.base import ContactModel, as_contact_model
 from kneesim.surrogate.targets import LOAD_NAMES, SEED_MAX_BOUND
 
-__all__ = ["FallbackContactModel", "fallback_blend", "fallback_tolerance"]
+__all__ = ["DEFAULT_BLEND", "FallbackContactModel", "fallback_blend", "fallback_tolerance"]
+
+DEFAULT_BLEND = 0.5  # where blending starts, a fraction of the tolerance (module docstring: why)
 
 
 def fallback_tolerance(tolerance) -> np.ndarray:
@@ -92,7 +94,7 @@ class FallbackContactModel(ContactModel):
     """
 
     def __init__(self, surrogate, fallback, tolerance=1.0, neighbours: int | None = None, outside: bool = True,
-                 record: bool = False, blend: float = 0.5):
+                 record: bool = False, blend: float = DEFAULT_BLEND):
         self.surrogate = surrogate
         self.fallback = as_contact_model(fallback)
         self.tolerance = fallback_tolerance(tolerance)
